@@ -1,0 +1,36 @@
+# The two commands that matter: `make demo` and `make test`. Both create .venv when missing.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+BIN := $(VENV)/bin
+
+LINT_DIRS := $(wildcard tubewatch backend worker frontend tests benchmarks migrations)
+
+.PHONY: venv venv-browser demo test lint format bench clean
+
+venv:
+	@bash scripts/bootstrap.sh
+
+venv-browser:
+	@bash scripts/bootstrap.sh --browser
+
+demo: venv
+	$(BIN)/tubewatch demo
+
+lint: venv
+	$(BIN)/ruff check $(LINT_DIRS)
+	$(BIN)/ruff format --check $(LINT_DIRS)
+	$(BIN)/mypy tubewatch
+
+format: venv
+	$(BIN)/ruff format $(LINT_DIRS)
+	$(BIN)/ruff check --fix $(LINT_DIRS)
+
+test: venv-browser lint
+	$(BIN)/pytest -q -rs
+
+bench: venv
+	$(PY) -m benchmarks.run
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""Benchmarks: accuracy and speed, each runnable as `python -m benchmarks.<name>`."""

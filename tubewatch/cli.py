@@ -1,0 +1,211 @@
+"""The ``tubewatch`` command line.
+
+Core commands (simulate, info, compare, demo) run here; service commands (serve, token, worker,
+migrate) are handed to ``backend.cli`` and the mover client to ``tubewatch.mover``, imported only
+when used so the core commands start fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+SERVICE_COMMANDS = {"serve", "token", "worker", "migrate"}
+
+
+@contextmanager
+def progress_bar(desc: str, enabled: bool = True) -> Iterator:
+    """A tqdm bar driven by ``on_progress(fraction, stage)`` callbacks (to stderr)."""
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=1000,
+        desc=desc,
+        disable=not enabled,
+        file=sys.stderr,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}",
+    )
+
+    def update(fraction: float, stage: str) -> None:
+        target = int(round(1000 * min(max(fraction, 0.0), 1.0)))
+        if target > bar.n:
+            bar.update(target - bar.n)
+        bar.set_postfix_str(stage, refresh=False)
+
+    try:
+        yield update
+    finally:
+        bar.close()
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from tubewatch.io import PointCloudFormatError, describe
+
+    try:
+        info = describe(Path(args.file))
+    except (PointCloudFormatError, OSError) as exc:
+        print(f"tubewatch info: {args.file}: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(info.to_dict()) if args.json else str(info))
+    return 0
+
+
+def _pipeline_params(args: argparse.Namespace):  # noqa: ANN202
+    from tubewatch.pipeline import PipelineParams
+    from tubewatch.tube import EnvelopeParams
+
+    params = PipelineParams().with_threshold(args.threshold)
+    det = params.detection
+    if args.sensor_axis is not None:
+        det = det.model_copy(update={"sensor_axis_yz_m": tuple(args.sensor_axis)})
+    tube = params.tube
+    if args.envelope is not None:
+        cy, cz, r = args.envelope
+        tube = tube.model_copy(
+            update={"envelope": EnvelopeParams(centre_yz_m=(cy, cz), radius_m=r)}
+        )
+    return params.model_copy(update={"detection": det, "tube": tube})
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from tubewatch.io import PointCloudFormatError, read_point_cloud
+    from tubewatch.pipeline import compare
+
+    try:
+        reference = read_point_cloud(Path(args.reference))
+        comparison = read_point_cloud(Path(args.comparison))
+    except (PointCloudFormatError, OSError) as exc:
+        print(f"tubewatch compare: {exc}", file=sys.stderr)
+        return 2
+    params = _pipeline_params(args)
+    with progress_bar("compare", not args.quiet) as on_progress:
+        result = compare(reference, comparison, params, on_progress=on_progress)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.to_json_dict(), indent=1))
+    if args.png:
+        from tubewatch.report import render_comparison_png
+
+        render_comparison_png(result, Path(args.png))
+    if not args.json or args.verbose:
+        print(format_summary(result))
+    return 0
+
+
+def format_summary(result) -> str:  # noqa: ANN001
+    reg = result.registration
+    t = reg.T_reference_comparison[:3, 3]
+    lines = [
+        f"registration: {reg.method}, converged={reg.converged}, {reg.iterations} iterations, "
+        f"RMS on stable structure {reg.rmse_m * 1000:.1f} mm",
+        f"  translation {t[0]:+.4f} {t[1]:+.4f} {t[2]:+.4f} m, along-track scale "
+        f"{reg.scale_x * 1e3:+.3f} per mille, "
+        f"degenerate axes: {', '.join(reg.degenerate_axes) or 'none'}",
+        f"anomalies: {len(result.anomalies)} (threshold {result.params.threshold_m * 1000:.0f} mm)",
+    ]
+    for a in result.anomalies:
+        size = [hi - lo for lo, hi in zip(a.bbox_min, a.bbox_max, strict=True)]
+        lines.append(
+            f"  #{a.id} {a.kind:<9} chainage {a.chainage_m:8.3f} m  y {a.centroid[1]:+.3f} z "
+            f"{a.centroid[2]:+.3f}  size {size[0]:.2f}x{size[1]:.2f}x{size[2]:.2f} m  max dev "
+            f"{a.max_deviation_m * 1000:.0f} mm  {a.n_points} pts  {a.severity}"
+        )
+    summ = result.tube.summary()
+    d = summ["diameter_m"]["mean"]
+    lines.append(
+        f"tube: gradient {summ['gradient_percent']:+.3f} %, "
+        + (f"mean circle-fit diameter {d:.3f} m" if d else "no cross-section fit")
+    )
+    lines.append("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in result.timings_s.items()))
+    return "\n".join(lines)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from tubewatch.simulate_cli import run_simulate_command
+
+    return run_simulate_command(args)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from tubewatch.demo import run_demo
+
+    return run_demo(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tubewatch", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("info", help="what a point-cloud file holds")
+    p.add_argument("file")
+    p.add_argument("--json", action="store_true", help="print a JSON object")
+    p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("compare", help="compare a comparison scan with its reference")
+    p.add_argument("reference")
+    p.add_argument("comparison")
+    p.add_argument("--threshold", type=float, default=0.02, help="change threshold, metres")
+    p.add_argument("--json", metavar="OUT", help="write the result as JSON")
+    p.add_argument("--png", metavar="OUT", help="write a picture (Fig. 15 colours)")
+    p.add_argument(
+        "--sensor-axis",
+        type=float,
+        nargs=2,
+        metavar=("Y", "Z"),
+        help="scanner axis in the cross-section, metres",
+    )
+    p.add_argument(
+        "--envelope",
+        type=float,
+        nargs=3,
+        metavar=("CY", "CZ", "R"),
+        help="vehicle envelope circle in the cross-section, metres",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--verbose", action="store_true", help="print the summary with --json too")
+    p.set_defaults(func=_cmd_compare)
+
+    from tubewatch.simulate_cli import add_simulate_arguments
+
+    p = sub.add_parser("simulate", help="simulate a reference and a comparison run")
+    add_simulate_arguments(p)
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("demo", help="the main job on the embedded default")
+    p.add_argument("--out", default="demo-out", help="folder for the demo's files")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--core-only", action="store_true", help="no service: simulate and compare only")
+    p.add_argument("--keep-running", action="store_true", help="leave the stack running")
+    p.set_defaults(func=_cmd_demo)
+
+    for name in sorted(SERVICE_COMMANDS) + ["mover", "viewer"]:
+        sub.add_parser(
+            name, help=f"service command (see `tubewatch {name} --help`)", add_help=False
+        )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    if args_list and args_list[0] in SERVICE_COMMANDS:
+        from backend.cli import main as backend_main
+
+        return int(backend_main(args_list) or 0)
+    if args_list and args_list[0] == "mover":
+        from tubewatch.mover import main_mover
+
+        return int(main_mover(args_list[1:]) or 0)
+    if args_list and args_list[0] == "viewer":
+        from frontend.viewer import main as viewer_main
+
+        return int(viewer_main(args_list[1:]) or 0)
+    parser = build_parser()
+    args = parser.parse_args(args_list)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

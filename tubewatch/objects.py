@@ -1,0 +1,272 @@
+"""Anomaly objects: changed points grouped into things an operator can act on.
+
+Changed points of each direction are grouped by connected voxels (26-neighbourhood); groups too
+small to be an object (noise, a single stray line) are dropped. A missing group and an appeared
+group close to each other are one object that moved: kind "displaced".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict
+from scipy import ndimage
+
+
+class ObjectParams(BaseModel):
+    """Grouping settings; lengths in metres."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    cluster_voxel_m: float = 0.04
+    """Changed points in touching voxels of this size form one group."""
+    min_points: int = 15
+    min_partner_points: int = 4
+    """A smaller group still counts as the other half of a displacement (a move along x often
+    shows as a full sliver at one end and a few points at the other)."""
+    min_extent_m: float = 0.0
+    pair_distance_m: float = 0.20
+    """An appeared and a missing group whose boxes lie this close are one displaced object."""
+    severity_high_m: float = 0.10
+    severity_medium_m: float = 0.05
+
+
+@dataclass(frozen=True)
+class Anomaly:
+    """One anomaly. Coordinates are metres in the reference cloud's local frame; ``chainage_m``
+    adds the reference origin's x (the segment's position in the tube)."""
+
+    id: int
+    kind: str  # appeared | missing | displaced | intrusion
+    centroid: tuple[float, float, float]
+    bbox_min: tuple[float, float, float]
+    bbox_max: tuple[float, float, float]
+    chainage_m: float
+    max_deviation_m: float
+    mean_deviation_m: float
+    n_points: int
+    severity: str  # low | medium | high | critical
+    in_envelope: bool = False
+    displacement_m: tuple[float, float, float] | None = None
+    n_points_comparison: int = 0
+    n_points_reference: int = 0
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_json_dict(self) -> dict:
+        return {
+            "id": self.id,
+            "kind": self.kind,
+            "centroid": list(self.centroid),
+            "bbox_min": list(self.bbox_min),
+            "bbox_max": list(self.bbox_max),
+            "chainage_m": self.chainage_m,
+            "max_deviation_m": self.max_deviation_m,
+            "mean_deviation_m": self.mean_deviation_m,
+            "n_points": self.n_points,
+            "severity": self.severity,
+            "in_envelope": self.in_envelope,
+            "displacement_m": list(self.displacement_m) if self.displacement_m else None,
+            "n_points_comparison": self.n_points_comparison,
+            "n_points_reference": self.n_points_reference,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Grouping:
+    """Groups of one direction: labels (N,) int32 (-1: not in a kept group), one entry per group."""
+
+    labels: NDArray[np.int32]
+    n_groups: int
+
+
+def group_points(
+    points: NDArray[np.floating],
+    changed: NDArray[np.bool_],
+    params: ObjectParams,
+    min_points: int | None = None,
+) -> Grouping:
+    """Connected components of the changed points (N, 3) on a voxel grid, of at least
+    ``min_points`` (default ``params.min_points``) points."""
+    labels = np.full(len(points), -1, dtype=np.int32)
+    idx = np.flatnonzero(changed)
+    if len(idx) == 0:
+        return Grouping(labels, 0)
+    p = np.asarray(points[idx], dtype=np.float64)
+    v = np.floor(p / params.cluster_voxel_m).astype(np.int64)
+    lo = v.min(axis=0)
+    v -= lo
+    shape = tuple(int(s) for s in v.max(axis=0) + 1)
+    grid = np.zeros(shape, dtype=bool)
+    grid[v[:, 0], v[:, 1], v[:, 2]] = True
+    comp, n = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+    lab = comp[v[:, 0], v[:, 1], v[:, 2]] - 1
+    counts = np.bincount(lab, minlength=n)
+    keep = counts >= (params.min_points if min_points is None else min_points)
+    remap = np.full(n, -1, dtype=np.int32)
+    remap[keep] = np.arange(int(keep.sum()), dtype=np.int32)
+    labels[idx] = remap[lab]
+    return Grouping(labels, int(keep.sum()))
+
+
+@dataclass(frozen=True)
+class _Group:
+    kind: str
+    points: NDArray[np.float64]
+    deviation: NDArray[np.float64]
+
+    @property
+    def bbox(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        return self.points.min(axis=0), self.points.max(axis=0)
+
+
+def _box_gap(a: _Group, b: _Group) -> float:
+    amin, amax = a.bbox
+    bmin, bmax = b.bbox
+    gap = np.maximum(0.0, np.maximum(amin - bmax, bmin - amax))
+    return float(np.linalg.norm(gap))
+
+
+def build_anomalies(
+    comparison_points: NDArray[np.floating],
+    comparison_deviation_m: NDArray[np.floating],
+    comparison_groups: Grouping,
+    reference_points: NDArray[np.floating],
+    reference_deviation_m: NDArray[np.floating],
+    reference_groups: Grouping,
+    params: ObjectParams,
+    *,
+    chainage_origin_m: float = 0.0,
+    in_envelope: NDArray[np.bool_] | None = None,
+) -> tuple[list[Anomaly], NDArray[np.int32], NDArray[np.int32]]:
+    """Anomalies from both directions' groups, with per-point anomaly ids for each cloud.
+
+    Returns the anomalies, comparison labels (M,) and reference labels (N,), -1 where a point
+    belongs to no anomaly. ``in_envelope`` (M,) marks comparison points inside the vehicle
+    envelope: an anomaly touching it is critical.
+    """
+    cmp = np.asarray(comparison_points, dtype=np.float64)
+    ref = np.asarray(reference_points, dtype=np.float64)
+    appeared = [
+        _Group(
+            "appeared",
+            cmp[comparison_groups.labels == g],
+            np.abs(np.nan_to_num(comparison_deviation_m[comparison_groups.labels == g], nan=0.0)),
+        )
+        for g in range(comparison_groups.n_groups)
+    ]
+    missing = [
+        _Group(
+            "missing",
+            ref[reference_groups.labels == g],
+            np.abs(np.nan_to_num(reference_deviation_m[reference_groups.labels == g], nan=0.0)),
+        )
+        for g in range(reference_groups.n_groups)
+    ]
+    # Groups come down to ``min_partner_points``; only those of ``min_points`` stand alone.
+    big_a = [len(a.points) >= params.min_points for a in appeared]
+    big_m = [len(m.points) >= params.min_points for m in missing]
+    # Pair each missing group with the nearest appeared group within reach: a displacement.
+    pairs: dict[int, int] = {}
+    taken: set[int] = set()
+    for mi in sorted(range(len(missing)), key=lambda i: -len(missing[i].points)):
+        m = missing[mi]
+        best, best_gap = -1, params.pair_distance_m
+        for ai, a in enumerate(appeared):
+            if ai in taken or not (big_m[mi] or big_a[ai]):
+                continue
+            gap = _box_gap(m, a)
+            if gap <= best_gap:
+                best, best_gap = ai, gap
+        if best >= 0:
+            pairs[mi] = best
+            taken.add(best)
+    cmp_labels = np.full(len(cmp), -1, dtype=np.int32)
+    ref_labels = np.full(len(ref), -1, dtype=np.int32)
+    env_cmp = in_envelope if in_envelope is not None else np.zeros(len(cmp), bool)
+    anomalies: list[Anomaly] = []
+
+    def add(
+        kind: str, a: _Group | None, m: _Group | None, a_id: int | None, m_id: int | None
+    ) -> None:
+        parts = [g for g in (a, m) if g is not None]
+        pts = np.vstack([g.points for g in parts])
+        dev = np.concatenate([g.deviation for g in parts])
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        # The object's place: where it is now if it appeared or moved, where it was if missing.
+        centre = (a or m).points.mean(axis=0)  # type: ignore[union-attr]
+        env = bool(a_id is not None and env_cmp[comparison_groups.labels == a_id].any())
+        max_dev = float(dev.max()) if len(dev) else 0.0
+        disp = None
+        if a is not None and m is not None:
+            disp = tuple(float(v) for v in a.points.mean(axis=0) - m.points.mean(axis=0))
+            max_dev = max(max_dev, float(np.linalg.norm(disp)))
+        aid = len(anomalies)
+        if a_id is not None:
+            cmp_labels[comparison_groups.labels == a_id] = aid
+        if m_id is not None:
+            ref_labels[reference_groups.labels == m_id] = aid
+        anomalies.append(
+            Anomaly(
+                id=aid,
+                kind=kind,
+                centroid=tuple(float(v) for v in centre),  # type: ignore[arg-type]
+                bbox_min=tuple(float(v) for v in lo),  # type: ignore[arg-type]
+                bbox_max=tuple(float(v) for v in hi),  # type: ignore[arg-type]
+                chainage_m=float(chainage_origin_m + centre[0]),
+                max_deviation_m=max_dev,
+                mean_deviation_m=float(dev.mean()) if len(dev) else 0.0,
+                n_points=int(len(pts)),
+                severity=_severity(max_dev, hi - lo, env, params),
+                in_envelope=env,
+                displacement_m=disp,  # type: ignore[arg-type]
+                n_points_comparison=int(len(a.points)) if a is not None else 0,
+                n_points_reference=int(len(m.points)) if m is not None else 0,
+            )
+        )
+
+    for mi, ai in pairs.items():
+        add("displaced", appeared[ai], missing[mi], ai, mi)
+    for ai, a in enumerate(appeared):
+        if ai not in taken and big_a[ai]:
+            kind = "displaced" if _present_nearby(a, ref, params) else "appeared"
+            add(kind, a, None, ai, None)
+    for mi, m in enumerate(missing):
+        if mi not in pairs and big_m[mi]:
+            kind = "displaced" if _present_nearby(m, cmp, params) else "missing"
+            add(kind, None, m, None, mi)
+    return anomalies, cmp_labels, ref_labels
+
+
+def _present_nearby(group: _Group, other: NDArray[np.float64], params: ObjectParams) -> bool:
+    """Does the other scan hold the same cross-section a few centimetres along the tube?
+
+    A move along x often shows at one end only (the scan plane is parallel to the faces that
+    look along x). If the object's cross-section is still there within ``pair_distance_m``
+    along x, the object moved; it did not appear or vanish.
+    """
+    lo, hi = group.bbox
+    grow = np.array([params.pair_distance_m, 0.01, 0.01])
+    sel = np.all((other >= lo - grow) & (other <= hi + grow), axis=1)
+    if not sel.any():
+        return False
+    near = other[sel]
+    # The footprint across the tube must be covered, not just touched by a wall behind it.
+    yz_lo, yz_hi = near[:, 1:].min(axis=0), near[:, 1:].max(axis=0)
+    span = np.maximum(hi[1:] - lo[1:], 0.01)
+    covered = np.minimum(yz_hi, hi[1:]) - np.maximum(yz_lo, lo[1:])
+    return bool(len(near) >= len(group.points) and np.all(covered >= 0.7 * span))
+
+
+def _severity(
+    max_dev: float, extent: NDArray[np.float64], in_envelope: bool, params: ObjectParams
+) -> str:
+    if in_envelope:
+        return "critical"
+    size = max(max_dev, float(extent.max()))
+    if size >= params.severity_high_m:
+        return "high"
+    if size >= params.severity_medium_m:
+        return "medium"
+    return "low"

@@ -1,0 +1,243 @@
+"""The method, step by step: register, detect both ways, group into anomalies, check the tube.
+
+Seed paper, Fig. 2: reference model, comparison model, compare with a user threshold, show the
+result. Each step is one module; this one only composes them, times them and keeps the
+parameters with the result so it can be reproduced.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict
+
+from tubewatch.detect import ChangeResult, DetectionParams, detect_changes
+from tubewatch.objects import Anomaly, ObjectParams, build_anomalies, group_points
+from tubewatch.register import RegistrationParams, RegistrationResult, register
+from tubewatch.tube import TubeParams, TubeProfile, analyse_tube, envelope_intrusions, min_clearance
+from tubewatch.types import PointCloud, ProgressFn, no_progress
+from tubewatch.voxel import build_voxel_map
+
+
+class PipelineParams(BaseModel):
+    """Every algorithm parameter of a comparison, stored as JSON with its result."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    threshold_m: float = 0.02
+    registration: RegistrationParams = RegistrationParams()
+    detection: DetectionParams = DetectionParams()
+    objects: ObjectParams = ObjectParams()
+    tube: TubeParams = TubeParams()
+
+    def with_threshold(self, threshold_m: float) -> PipelineParams:
+        det = self.detection.model_copy(update={"threshold_m": threshold_m})
+        return self.model_copy(update={"threshold_m": threshold_m, "detection": det})
+
+
+@dataclass(frozen=True, eq=False)
+class ComparisonResult:
+    """Everything one comparison produced.
+
+    aligned_comparison: the comparison cloud mapped into the reference-local frame (origin of the
+        reference). comparison_deviation_m (M,), reference_deviation_m (N,): signed point-to-plane
+        distances, NaN without support. comparison_labels (M,), reference_labels (N,): anomaly id
+        per point or -1. The reference's finite points are ``reference_points`` (N, 3).
+    """
+
+    registration: RegistrationResult
+    anomalies: list[Anomaly]
+    tube: TubeProfile
+    timings_s: dict[str, float]
+    params: PipelineParams
+    reference_points: NDArray[np.float32]
+    reference_origin: NDArray[np.float64]
+    aligned_comparison: PointCloud
+    comparison_deviation_m: NDArray[np.float32]
+    reference_deviation_m: NDArray[np.float32]
+    comparison_labels: NDArray[np.int32]
+    reference_labels: NDArray[np.int32]
+    changes: ChangeResult
+
+    def to_json_dict(self) -> dict:
+        """The ``tubewatch compare --json`` contract."""
+        return {
+            "registration": self.registration.to_json_dict(),
+            "anomalies": [a.to_json_dict() for a in self.anomalies],
+            "tube": self.tube.to_json_dict(),
+            "timings_s": dict(self.timings_s),
+            "params": self.params.model_dump(mode="json"),
+            "reference_origin": [float(v) for v in self.reference_origin],
+            "noise_sigma_m": self.changes.noise_sigma_m,
+        }
+
+
+def compare(
+    reference: PointCloud,
+    comparison: PointCloud,
+    params: PipelineParams = PipelineParams(),
+    *,
+    T_init: NDArray[np.float64] | None = None,
+    on_progress: ProgressFn = no_progress,
+) -> ComparisonResult:
+    """Compare a comparison scan with its segment's reference.
+
+    Both clouds are local to their origins (chainages); the reference's frame is the frame of the
+    result. ``T_init`` overrides the encoder's prior (4, 4).
+    """
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    ref_cloud = reference.finite()
+    cmp_cloud = comparison.finite()
+    ref = ref_cloud.points
+    on_progress(0.0, "register")
+
+    # 1. Align the comparison to the reference: encoder prior, robust ICP, fixtures along x.
+    t = time.perf_counter()
+    # One plane map of the reference serves registration (targets, normals) and detection.
+    ref_map = build_voxel_map(ref, params.detection.plane_voxel_m, with_covariance=True)
+    reg = register(
+        ref_cloud,
+        cmp_cloud,
+        params.registration,
+        T_init=T_init,
+        reference_map=(
+            ref_map if params.registration.voxel_size_m == params.detection.plane_voxel_m else None
+        ),
+        on_progress=lambda f, s: on_progress(0.45 * f, s),
+    )
+    cmp_aligned = reg.apply(cmp_cloud.points)
+    timings["register"] = time.perf_counter() - t
+
+    # 2. Changes both ways with a level of detection (Eq. 3 distances, M3C2's LoD, free space).
+    on_progress(0.45, "detect")
+    t = time.perf_counter()
+    det = params.detection
+    changes = detect_changes(
+        ref, cmp_aligned, det, registration_error_m=_reg_error(reg), reference_planes=ref_map
+    )
+    timings["detect"] = time.perf_counter() - t
+
+    # 3. Group changed points into anomaly objects; anything in the envelope is critical.
+    on_progress(0.8, "objects")
+    t = time.perf_counter()
+    env_mask = (
+        envelope_intrusions(cmp_aligned, params.tube.envelope) if params.tube.envelope else None
+    )
+    small = params.objects.min_partner_points
+    cmp_groups = group_points(cmp_aligned, changes.comparison.changed, params.objects, small)
+    ref_groups = group_points(ref, changes.reference.changed, params.objects, small)
+    anomalies, cmp_labels, ref_labels = build_anomalies(
+        cmp_aligned,
+        changes.comparison.deviation_m,
+        cmp_groups,
+        ref,
+        changes.reference.deviation_m,
+        ref_groups,
+        params.objects,
+        chainage_origin_m=float(reference.origin[0]),
+        in_envelope=env_mask,
+    )
+    if env_mask is not None:
+        anomalies, cmp_labels = _envelope_intrusions(
+            anomalies,
+            cmp_labels,
+            cmp_aligned,
+            changes.comparison.deviation_m,
+            env_mask,
+            params,
+            float(reference.origin[0]),
+        )
+    timings["objects"] = time.perf_counter() - t
+
+    # 4. The tube itself: centreline, gradient, diameter, ovality, envelope clearance.
+    on_progress(0.9, "tube")
+    t = time.perf_counter()
+    profile = analyse_tube(ref, params.tube, chainage_origin_m=float(reference.origin[0]))
+    if params.tube.envelope is not None and env_mask is not None:
+        profile = TubeProfile(
+            **{
+                **profile.__dict__,
+                "envelope_points": int(env_mask.sum()),
+                "min_clearance_m": min_clearance(cmp_aligned, params.tube.envelope),
+            }
+        )
+    timings["tube"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t_start
+    on_progress(1.0, "done")
+    return ComparisonResult(
+        registration=reg,
+        anomalies=anomalies,
+        tube=profile,
+        timings_s=timings,
+        params=params,
+        reference_points=ref,
+        reference_origin=reference.origin.copy(),
+        aligned_comparison=PointCloud(
+            cmp_aligned.astype(np.float32), dict(cmp_cloud.fields), reference.origin.copy()
+        ),
+        comparison_deviation_m=changes.comparison.deviation_m,
+        reference_deviation_m=changes.reference.deviation_m,
+        comparison_labels=cmp_labels,
+        reference_labels=ref_labels,
+        changes=changes,
+    )
+
+
+def _reg_error(reg: RegistrationResult) -> float:
+    """Registration error for the LoD: the misalignment part of the stable-structure RMS.
+
+    Along the axis the error is handled by the detector's x tolerance instead; across it the
+    fit on walls and floor is sub-millimetre to millimetres.
+    """
+    err = reg.alignment_error_m
+    return float(err) if np.isfinite(err) else 0.05
+
+
+def _envelope_intrusions(
+    anomalies: list[Anomaly],
+    cmp_labels: NDArray[np.int32],
+    cmp_aligned: NDArray[np.float64],
+    deviation: NDArray[np.float32],
+    env_mask: NDArray[np.bool_],
+    params: PipelineParams,
+    chainage_origin_m: float,
+) -> tuple[list[Anomaly], NDArray[np.int32]]:
+    """Points in the envelope not already part of an anomaly become critical intrusions."""
+    from tubewatch.objects import Grouping, _severity
+
+    free = env_mask & (cmp_labels < 0)
+    groups: Grouping = group_points(
+        cmp_aligned,
+        free,
+        params.objects.model_copy(update={"min_points": params.tube.envelope_min_points}),
+    )
+    out = list(anomalies)
+    for g in range(groups.n_groups):
+        sel = groups.labels == g
+        pts = cmp_aligned[sel]
+        centre = pts.mean(axis=0)
+        dev = np.abs(np.nan_to_num(deviation[sel], nan=0.0))
+        aid = len(out)
+        cmp_labels[sel] = aid
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        out.append(
+            Anomaly(
+                id=aid,
+                kind="intrusion",
+                centroid=(float(centre[0]), float(centre[1]), float(centre[2])),
+                bbox_min=(float(lo[0]), float(lo[1]), float(lo[2])),
+                bbox_max=(float(hi[0]), float(hi[1]), float(hi[2])),
+                chainage_m=chainage_origin_m + float(centre[0]),
+                max_deviation_m=float(dev.max()),
+                mean_deviation_m=float(dev.mean()),
+                n_points=int(sel.sum()),
+                severity=_severity(0.0, hi - lo, True, params.objects),
+                in_envelope=True,
+                n_points_comparison=int(sel.sum()),
+            )
+        )
+    return out, cmp_labels

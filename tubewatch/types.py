@@ -1,0 +1,111 @@
+"""Data types shared by every stage of the core.
+
+Frames and units: metres, seconds, radians. The tube frame is right-handed with x along the
+tube (chainage), y across and z up, as in the seed paper (Section 3.3). Point coordinates are
+kept *local* (float32 loses millimetres far from the origin); ``origin`` places them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+ProgressFn = Callable[[float, str], None]
+"""``on_progress(fraction, stage)``: fraction in [0, 1], stage a short name."""
+
+
+def no_progress(fraction: float, stage: str) -> None:
+    """The do-nothing progress callback (tests and library callers pass nothing)."""
+
+
+@dataclass(frozen=True, eq=False)
+class PointCloud:
+    """A point cloud with optional per-point fields.
+
+    points: shape (N, 3), float32, metres, local frame; absolute = origin + points.
+    fields: extra per-point arrays keyed by name, each of length N
+        (e.g. "intensity" (N,), "rgb" (N, 3) uint8, "normal" (N, 3), "timestamp" (N,)).
+    origin: shape (3,), float64, metres; where the local frame's zero lies.
+    width, height: organised clouds have height > 1 and width * height == N, with NaN
+        for missing returns; unorganised clouds have height 1.
+    """
+
+    points: NDArray[np.float32]
+    fields: Mapping[str, NDArray] = field(default_factory=dict)
+    origin: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    width: int = 0
+    height: int = 1
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+        if pts.dtype != np.float32:
+            pts = pts.astype(np.float32)
+        object.__setattr__(self, "points", pts)
+        object.__setattr__(self, "origin", np.asarray(self.origin, dtype=np.float64).reshape(3))
+        for name, values in self.fields.items():
+            if len(values) != len(pts):
+                raise ValueError(f"field {name!r} has {len(values)} values for {len(pts)} points")
+        if self.width == 0:
+            object.__setattr__(self, "width", len(pts) // max(self.height, 1))
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    @property
+    def finite_mask(self) -> NDArray[np.bool_]:
+        """(N,) True where all three coordinates are finite."""
+        return np.asarray(np.isfinite(self.points).all(axis=1))
+
+    def select(self, mask_or_index: NDArray) -> PointCloud:
+        """A new unorganised cloud of the selected points, fields carried along."""
+        pts = self.points[mask_or_index]
+        fields = {k: v[mask_or_index] for k, v in self.fields.items()}
+        return PointCloud(pts, fields, self.origin.copy(), width=len(pts), height=1)
+
+    def finite(self) -> PointCloud:
+        """The cloud without NaN / inf points (organisation is lost)."""
+        return self.select(self.finite_mask)
+
+    def absolute(self) -> NDArray[np.float64]:
+        """(N, 3) float64 coordinates in the global frame."""
+        return self.points.astype(np.float64) + self.origin
+
+
+@dataclass(frozen=True, eq=False)
+class ScanLine:
+    """One rotation of the 2D LiDAR (the ROS LaserScan, reduced to what we use).
+
+    timestamp_s: time of the first beam, seconds.
+    angle_min_rad, angle_increment_rad: beam i points at angle_min + i * angle_increment,
+        measured in the scan plane from the sensor's +y axis towards +z.
+    ranges_m: shape (K,), float32; NaN / inf / out-of-range values are dropped on assembly.
+    intensities: shape (K,) or None.
+    time_increment_s: time between beams; None means 1 / the sensor's pulse rate.
+    """
+
+    timestamp_s: float
+    angle_min_rad: float
+    angle_increment_rad: float
+    ranges_m: NDArray[np.float32]
+    intensities: NDArray[np.float32] | None = None
+    time_increment_s: float | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Odometry:
+    """Odometry samples of the mover, sorted by time.
+
+    timestamps_s: shape (M,).
+    chainage_m: shape (M,), float64; distance along the tube from the wheel encoder.
+    attitude_wxyz: shape (M, 4) unit quaternions from the IMU (body to tube frame), or None
+        for a level mover.
+    """
+
+    timestamps_s: NDArray[np.float64]
+    chainage_m: NDArray[np.float64]
+    attitude_wxyz: NDArray[np.float64] | None = None

@@ -1,0 +1,214 @@
+"""Voxel hashing: the one data structure behind downsampling, plane maps and change grouping.
+
+A voxel map buckets points by ``floor(p / size)`` and keeps, per occupied voxel, the count, mean and
+(optionally) the covariance. Sorting the int64 voxel keys once gives every statistic with
+``np.add.reduceat``, so a 1.8M-point scan is bucketed in a few hundred milliseconds with no
+per-point Python.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+
+
+def voxel_coords(points: NDArray[np.floating], size_m: NDArray[np.float64] | float) -> NDArray:
+    """(N, 3) int64 voxel indices of ``points`` (N, 3) for voxel edge(s) ``size_m``."""
+    return np.floor(np.asarray(points, dtype=np.float64) / size_m).astype(np.int64)
+
+
+def pack_keys(coords: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(N,) int64 keys of voxel indices (N, 3); each index must lie within +-2**20."""
+    c = coords + _OFFSET
+    if c.size and (c.min() < 0 or c.max() > _MASK):
+        raise ValueError("cloud too large for the voxel size: indices beyond +-2**20 voxels")
+    return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
+
+
+def unpack_keys(keys: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Inverse of :func:`pack_keys`: (N,) keys -> (N, 3) voxel indices."""
+    return (
+        np.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK], axis=1)
+        - _OFFSET
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class VoxelMap:
+    """Per-voxel statistics of a cloud.
+
+    keys: (V,) sorted int64 voxel keys.  coords: (V, 3) int64 voxel indices.
+    counts: (V,) points per voxel.  means: (V, 3) float64 centroids, metres.
+    covariances: (V, 3, 3) float64 or None.  point_voxel: (N,) voxel index of every input point.
+    size_m: (3,) voxel edges.
+    """
+
+    keys: NDArray[np.int64]
+    coords: NDArray[np.int64]
+    counts: NDArray[np.int64]
+    means: NDArray[np.float64]
+    covariances: NDArray[np.float64] | None
+    point_voxel: NDArray[np.intp]
+    size_m: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def lookup(self, keys: NDArray[np.int64]) -> NDArray[np.intp]:
+        """Voxel index of each key, -1 where the voxel is empty."""
+        idx = np.searchsorted(self.keys, keys)
+        idx = np.minimum(idx, len(self.keys) - 1)
+        found = self.keys[idx] == keys if len(self.keys) else np.zeros(len(keys), bool)
+        return np.where(found, idx, -1)
+
+
+_DENSE_CELLS_MAX = 48_000_000
+
+
+def _group(coords: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
+    """Occupied voxels (V, 3), sorted lexicographically, and each point's voxel index (N,).
+
+    Where the occupied box is small enough (a tube segment at centimetre voxels is), a dense
+    lookup table replaces sorting: two passes over the points and no O(N log N) step.
+    """
+    lo = coords.min(axis=0)
+    c = coords - lo
+    dims = c.max(axis=0) + 1
+    n_cells = int(np.prod(dims.astype(np.float64)))
+    if n_cells <= _DENSE_CELLS_MAX:
+        lin = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
+        occupied = np.flatnonzero(np.bincount(lin, minlength=n_cells))
+        lut = np.full(n_cells, -1, dtype=np.intp)
+        lut[occupied] = np.arange(len(occupied))
+        vox = np.stack(np.unravel_index(occupied, tuple(int(d) for d in dims)), axis=1) + lo
+        return vox.astype(np.int64), lut[lin]
+    keys = pack_keys(coords)
+    ukeys, inverse = np.unique(keys, return_inverse=True)
+    return unpack_keys(ukeys), inverse.astype(np.intp)
+
+
+def build_voxel_map(
+    points: NDArray[np.floating],
+    size_m: float | tuple[float, float, float],
+    *,
+    with_covariance: bool = False,
+) -> VoxelMap:
+    """Bucket ``points`` (N, 3) metres into voxels of edge ``size_m`` (scalar or per axis)."""
+    size = np.broadcast_to(np.asarray(size_m, dtype=np.float64), (3,)).copy()
+    pts = np.asarray(points)
+    if len(pts) == 0:
+        empty = np.zeros((0, 3))
+        return VoxelMap(
+            np.zeros(0, np.int64),
+            np.zeros((0, 3), np.int64),
+            np.zeros(0, np.int64),
+            empty,
+            np.zeros((0, 3, 3)) if with_covariance else None,
+            np.zeros(0, np.intp),
+            size,
+        )
+    coords = np.floor(pts * (1.0 / size).astype(pts.dtype)).astype(np.int64)
+    vox, point_voxel = _group(coords)
+    n_vox = len(vox)
+    counts = np.bincount(point_voxel, minlength=n_vox).astype(np.int64)
+    # Statistics relative to each voxel's corner keep float64 sums exact enough far from 0.
+    q = pts.astype(np.float64) - coords * size
+    sums = np.stack(
+        [np.bincount(point_voxel, weights=q[:, k], minlength=n_vox) for k in range(3)], 1
+    )
+    n = counts[:, None].astype(np.float64)
+    local_mean = sums / n
+    means = local_mean + vox * size
+    covs = None
+    if with_covariance:
+        covs = np.empty((n_vox, 3, 3))
+        for i in range(3):
+            for j in range(i, 3):
+                m = np.bincount(point_voxel, weights=q[:, i] * q[:, j], minlength=n_vox) / n[:, 0]
+                covs[:, i, j] = covs[:, j, i] = m - local_mean[:, i] * local_mean[:, j]
+    return VoxelMap(pack_keys(vox), vox, counts, means, covs, point_voxel, size)
+
+
+@dataclass(frozen=True, eq=False)
+class Planes:
+    """Local planes fitted to voxels.
+
+    normals: (V, 3) unit normals.  sigma_m: (V,) std of points along the normal.
+    well_defined: (V,) True where the fit had enough spread to define a plane.
+    """
+
+    normals: NDArray[np.float64]
+    sigma_m: NDArray[np.float64]
+    well_defined: NDArray[np.bool_]
+    centres: NDArray[np.float64]
+    """(V, 3) a point on each plane: the voxel's centroid, or the pooled one."""
+
+
+_NEIGHBOURS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)])
+
+
+def pooled_moments(vmap: VoxelMap) -> tuple[NDArray, NDArray, NDArray]:
+    """Counts (V,), means (V, 3) and covariances (V, 3, 3) of each voxel with its 26 neighbours.
+
+    A noisy surface lying along a voxel boundary splits between two voxels, each holding one
+    side of the noise; a plane fitted to either is offset from the surface. Pooling the
+    neighbourhood puts the whole noise band into every plane, so residuals are unbiased.
+    """
+    if vmap.covariances is None:
+        raise ValueError("pooled_moments needs a voxel map built with covariances")
+    n = vmap.counts.astype(np.float64)
+    second = vmap.covariances + vmap.means[:, :, None] * vmap.means[:, None, :]
+    cnt = np.zeros(len(vmap))
+    s1 = np.zeros((len(vmap), 3))
+    s2 = np.zeros((len(vmap), 3, 3))
+    for off in _NEIGHBOURS:
+        idx = vmap.lookup(pack_keys(vmap.coords + off))
+        ok = idx >= 0
+        j = idx[ok]
+        cnt[ok] += n[j]
+        s1[ok] += n[j, None] * vmap.means[j]
+        s2[ok] += n[j, None, None] * second[j]
+    mean = s1 / cnt[:, None]
+    cov = s2 / cnt[:, None, None] - mean[:, :, None] * mean[:, None, :]
+    return cnt, mean, cov
+
+
+def fit_planes(vmap: VoxelMap, min_points: int = 5, *, pooled: bool = True) -> Planes:
+    """Plane per voxel from its covariance (smallest eigenvector).
+
+    Voxels whose points lie on one scan line are rank-deficient (a line, not a plane); there the
+    surface is taken as extruded along x (the tube's axis), so the normal is the in-plane
+    perpendicular of the line direction. That is the right guess for tube walls and fixtures,
+    which the scan plane cuts across.
+    """
+    if vmap.covariances is None:
+        raise ValueError("fit_planes needs a voxel map built with covariances")
+    if pooled:
+        counts, centres, covs = pooled_moments(vmap)
+    else:
+        counts, centres, covs = vmap.counts.astype(np.float64), vmap.means, vmap.covariances
+    evals, evecs = np.linalg.eigh(covs)
+    normals = evecs[:, :, 0].copy()
+    sigma = np.sqrt(np.maximum(evals[:, 0], 0.0))
+    spread = np.sqrt(np.maximum(evals[:, 1], 0.0))
+    linear = spread < 0.15 * np.sqrt(np.maximum(evals[:, 2], 1e-12))
+    if linear.any():
+        line_dir = evecs[linear, :, 2]
+        # normal = x-axis cross line direction, i.e. in the y-z plane, perpendicular to the line.
+        n = np.stack([np.zeros(linear.sum()), -line_dir[:, 2], line_dir[:, 1]], axis=1)
+        norm = np.linalg.norm(n, axis=1, keepdims=True)
+        ok = norm[:, 0] > 0.3
+        n[ok] /= norm[ok]
+        idx = np.flatnonzero(linear)
+        normals[idx[ok]] = n[ok]
+        # Residual spread perpendicular to the line within the scan plane.
+        sigma[idx[ok]] = np.sqrt(np.maximum(evals[idx[ok], 1], 0.0))
+    well = (vmap.counts >= min_points) & (np.sqrt(np.maximum(evals[:, 2], 0.0)) > 1e-4)
+    well &= counts >= min_points
+    return Planes(normals, sigma, well, centres)
