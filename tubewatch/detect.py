@@ -213,7 +213,7 @@ def _free_space_test(
 
 def _noise_sigma(vmap: VoxelMap) -> float:
     """Robust sensor noise: the median spread of well-filled voxels along their normal."""
-    planes = fit_planes(vmap)
+    planes = fit_planes(vmap, min_points=4)
     sel = planes.well_defined & (vmap.counts >= 10)
     if not sel.any():
         return 0.01

@@ -38,7 +38,7 @@ class RegistrationParams(BaseModel):
 
     voxel_size_m: float = 0.05
     """Downsampling voxel for the fit (the paper's 5 cm)."""
-    max_iterations: int = 40
+    max_iterations: int = 30
     max_source_points: int = 100_000
     """Comparison points drawn for the fit."""
     max_correspondence_m: float = 0.30
@@ -94,8 +94,7 @@ class RegistrationResult:
 
     def apply(self, points: NDArray[np.floating]) -> NDArray[np.float64]:
         """Map comparison-local points (N, 3) into the reference-local frame."""
-        T = self.T_reference_comparison
-        return np.asarray(points, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+        return _apply(self.T_reference_comparison, points)
 
     def to_json_dict(self) -> dict:
         return {
@@ -232,8 +231,14 @@ class _IcpOutcome:
     eigenvalues: NDArray[np.float64]
 
 
-def _apply(T: NDArray[np.float64], points: NDArray[np.float64]) -> NDArray[np.float64]:
-    return points @ T[:3, :3].T + T[:3, 3]
+def _apply(T: NDArray[np.float64], points: NDArray[np.floating]) -> NDArray[np.float64]:
+    """T (4, 4) applied to points (N, 3). Written out per column: numpy's matmul of an
+    (N, 3) array with a strided 3x3 was ten times slower here."""
+    out = np.empty((len(points), 3), dtype=np.float64)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    for i in range(3):
+        out[:, i] = T[i, 0] * x + T[i, 1] * y + T[i, 2] * z + T[i, 3]
+    return out
 
 
 def _rotation(omega: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -270,6 +275,7 @@ def _robust_icp(
     target = planes.centres[well]
     normals = planes.normals[well]
     tree = cKDTree(target)
+    coarse = source[::5]
     centre = target.mean(axis=0)
     # Lever arms: a rotation about x moves points by its angle times their distance from x.
     d2 = (target - centre) ** 2
@@ -292,12 +298,14 @@ def _robust_icp(
         scale_k = params.robust_scale_m + frac * (
             params.final_robust_scale_m - params.robust_scale_m
         )
-        moved = _apply(T, source)
         if frac < 1.0:
+            # Coarse iterations: a fifth of the sources is plenty to pull in from the prior.
+            moved = _apply(T, coarse)
             dist, idx = tree.query(moved, k=1, distance_upper_bound=gate, workers=_WORKERS)
             ok = np.isfinite(dist)
             q_all, n_all = target, normals
         else:
+            moved = _apply(T, source)
             vox = vmap.lookup(pack_keys(voxel_coords(moved, vmap.size_m)))
             ok = vox >= 0
             ok[ok] = well[vox[ok]]
@@ -439,9 +447,11 @@ def _structure_profile(
 
 
 def _subsample(points: NDArray[np.float64], n_max: int, seed: int = 0) -> NDArray[np.float64]:
+    """At most n_max points drawn uniformly (with replacement: drawing without it costs a
+    permutation of the whole cloud, and a repeat now and then changes nothing here)."""
     if len(points) <= n_max:
         return points
-    return points[np.random.default_rng(seed).choice(len(points), n_max, replace=False)]
+    return points[np.random.default_rng(seed).integers(0, len(points), n_max)]
 
 
 def _along_track(

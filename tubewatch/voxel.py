@@ -8,7 +8,7 @@ per-point Python.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,6 +56,9 @@ class VoxelMap:
     covariances: NDArray[np.float64] | None
     point_voxel: NDArray[np.intp]
     size_m: NDArray[np.float64]
+    plane_cache: dict = field(default_factory=dict, repr=False)
+    """Planes already fitted to this map, by (min_points, pooled): registration and detection
+    share one reference map."""
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -189,6 +192,16 @@ def fit_planes(vmap: VoxelMap, min_points: int = 5, *, pooled: bool = True) -> P
     """
     if vmap.covariances is None:
         raise ValueError("fit_planes needs a voxel map built with covariances")
+    cached = vmap.plane_cache.get((min_points, pooled))
+    if cached is not None:
+        return cached
+    planes = _fit_planes(vmap, min_points, pooled)
+    vmap.plane_cache[(min_points, pooled)] = planes
+    return planes
+
+
+def _fit_planes(vmap: VoxelMap, min_points: int, pooled: bool) -> Planes:
+    assert vmap.covariances is not None
     if pooled:
         counts, centres, covs = pooled_moments(vmap)
     else:
