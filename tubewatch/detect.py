@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 from scipy.spatial import cKDTree
 
-from tubewatch.voxel import VoxelMap, build_voxel_map, fit_planes
+from tubewatch.voxel import VoxelMap, build_voxel_map, fit_planes, pack_keys, voxel_coords
 
 
 class DetectionParams(BaseModel):
@@ -51,8 +51,10 @@ class DetectionParams(BaseModel):
     (the simulator's default mount: on the mover's centreline, 1.5 m above the floor)."""
     range_bin_x_m: float = 0.01
     range_bin_angle_deg: float = 0.25
-    x_tolerance_m: float = 0.006
+    x_tolerance_m: float = 0.003
     """Along-track alignment tolerance: a change must survive this shift of the query."""
+    x_tolerance_unfixed_m: float = 0.05
+    """The tolerance when registration could not fix x (the encoder's error, centimetres)."""
     x_margin_m: float = 0.003
     """The other scan's lines closer than this to the query along x are passed over."""
     max_line_gap_m: float = 0.10
@@ -225,26 +227,32 @@ def _deviation_to_planes(
 ) -> NDArray[np.float32]:
     """Signed distance of each point (N, 3) to the nearest plane of ``other``'s plane map.
 
-    The nearest plane is found once per voxel of ``own`` (the points' own small voxels), then
-    every point is projected on its voxel's plane: full resolution at the cost of a voxel query.
+    The plane is chosen once per voxel of ``own`` (the points' own small voxels): the other
+    map's voxel at the same place when it holds a plane (most of a tube), else the nearest plane
+    centre within ``support_radius_m`` (what changed). Every point is then projected on its
+    voxel's plane: full resolution at the cost of a per-voxel choice.
     """
     planes = fit_planes(other, min_points=4)
     usable = np.flatnonzero(planes.well_defined)
     if len(usable) == 0:
         return np.full(len(points), np.nan, np.float32)
-    tree = cKDTree(planes.centres[usable])
-    dist, nearest = tree.query(
-        own.means, k=1, distance_upper_bound=params.support_radius_m, workers=2
-    )
-    ok_vox = np.isfinite(dist)
-    nearest = np.where(ok_vox, nearest, 0)
-    vox_plane = usable[nearest]
+    here = other.lookup(pack_keys(voxel_coords(own.means, other.size_m)))
+    vox_plane = np.where(here >= 0, here, 0)
+    found = (here >= 0) & planes.well_defined[vox_plane]
+    rest = np.flatnonzero(~found)
+    if len(rest):
+        tree = cKDTree(planes.centres[usable])
+        dist, nearest = tree.query(
+            own.means[rest], k=1, distance_upper_bound=params.support_radius_m, workers=2
+        )
+        hit = np.isfinite(dist)
+        vox_plane[rest[hit]] = usable[nearest[hit]]
+        found[rest[hit]] = True
     per_point_plane = vox_plane[own.point_voxel]
     n = planes.normals[per_point_plane]
     mu = planes.centres[per_point_plane]
     d = np.einsum("ij,ij->i", n, points - mu)
-    # Orient normals towards the sensor side consistently: sign by the axis direction.
-    return np.where(ok_vox[own.point_voxel], d, np.nan).astype(np.float32)
+    return np.where(found[own.point_voxel], d, np.nan).astype(np.float32)
 
 
 def detect_direction(

@@ -29,6 +29,10 @@ class ObjectParams(BaseModel):
     min_extent_m: float = 0.0
     pair_distance_m: float = 0.20
     """An appeared and a missing group whose boxes lie this close are one displaced object."""
+    single_line_max_spacing_m: float = 0.03
+    """Where lines are farther apart than this, a change seen on one line only is not raised
+    (it is counted as unconfirmed): the other scan's lines either side of it are too far
+    apart to vouch that nothing stood there. Scan slower to confirm."""
     severity_high_m: float = 0.10
     severity_medium_m: float = 0.05
 
@@ -139,7 +143,9 @@ def build_anomalies(
     *,
     chainage_origin_m: float = 0.0,
     in_envelope: NDArray[np.bool_] | None = None,
-) -> tuple[list[Anomaly], NDArray[np.int32], NDArray[np.int32]]:
+    comparison_line_spacing_m: float = 0.0,
+    reference_line_spacing_m: float = 0.0,
+) -> Objects:
     """Anomalies from both directions' groups, with per-point anomaly ids for each cloud.
 
     Returns the anomalies, comparison labels (M,) and reference labels (N,), -1 where a point
@@ -164,9 +170,25 @@ def build_anomalies(
         )
         for g in range(reference_groups.n_groups)
     ]
-    # Groups come down to ``min_partner_points``; only those of ``min_points`` stand alone.
-    big_a = [len(a.points) >= params.min_points for a in appeared]
-    big_m = [len(m.points) >= params.min_points for m in missing]
+
+    # Groups come down to ``min_partner_points``; only those of ``min_points`` stand alone,
+    # and with sparse lines only those seen on two lines.
+    unconfirmed: list[int] = []
+
+    def stands(g: _Group, spacing: float, other: NDArray[np.float64]) -> bool:
+        lo, hi = g.bbox
+        if len(g.points) < params.min_points:
+            return False
+        one_line = (hi[0] - lo[0]) < 0.5 * spacing
+        if not one_line or spacing <= params.single_line_max_spacing_m:
+            return True
+        # Seen on one line where lines are sparse: the other scan's lines either side are
+        # too far apart to vouch that nothing was there. Counted as unconfirmed, not raised.
+        unconfirmed.append(len(g.points))
+        return False
+
+    big_a = [stands(a, comparison_line_spacing_m, ref) for a in appeared]
+    big_m = [stands(m, reference_line_spacing_m, cmp) for m in missing]
     # Pair each missing group with the nearest appeared group within reach: a displacement.
     pairs: dict[int, int] = {}
     taken: set[int] = set()
@@ -236,7 +258,18 @@ def build_anomalies(
         if mi not in pairs and big_m[mi]:
             kind = "displaced" if _present_nearby(m, cmp, params) else "missing"
             add(kind, None, m, None, mi)
-    return anomalies, cmp_labels, ref_labels
+    return Objects(anomalies, cmp_labels, ref_labels, len(unconfirmed))
+
+
+@dataclass(frozen=True, eq=False)
+class Objects:
+    """What :func:`build_anomalies` made: the anomalies, per-point anomaly ids (-1: none) of
+    each cloud, and how many single-line changes were left unconfirmed (sparse lines)."""
+
+    anomalies: list[Anomaly]
+    comparison_labels: NDArray[np.int32]
+    reference_labels: NDArray[np.int32]
+    unconfirmed: int = 0
 
 
 def _present_nearby(group: _Group, other: NDArray[np.float64], params: ObjectParams) -> bool:

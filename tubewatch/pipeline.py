@@ -16,7 +16,12 @@ from pydantic import BaseModel, ConfigDict
 
 from tubewatch.detect import ChangeResult, DetectionParams, detect_changes
 from tubewatch.objects import Anomaly, ObjectParams, build_anomalies, group_points
-from tubewatch.register import RegistrationParams, RegistrationResult, register
+from tubewatch.register import (
+    RegistrationParams,
+    RegistrationResult,
+    estimate_line_spacing,
+    register,
+)
 from tubewatch.tube import TubeParams, TubeProfile, analyse_tube, envelope_intrusions, min_clearance
 from tubewatch.types import PointCloud, ProgressFn, no_progress
 from tubewatch.voxel import build_voxel_map
@@ -61,6 +66,8 @@ class ComparisonResult:
     comparison_labels: NDArray[np.int32]
     reference_labels: NDArray[np.int32]
     changes: ChangeResult
+    unconfirmed_changes: int = 0
+    """Changes seen on one scan line only where lines are sparse: not raised (see objects)."""
 
     def to_json_dict(self) -> dict:
         """The ``tubewatch compare --json`` contract."""
@@ -72,6 +79,7 @@ class ComparisonResult:
             "params": self.params.model_dump(mode="json"),
             "reference_origin": [float(v) for v in self.reference_origin],
             "noise_sigma_m": self.changes.noise_sigma_m,
+            "unconfirmed_changes": self.unconfirmed_changes,
         }
 
 
@@ -116,6 +124,13 @@ def compare(
     on_progress(0.45, "detect")
     t = time.perf_counter()
     det = params.detection
+    # The x tolerance grows with what registration left uncertain along the axis; where the
+    # fixtures could not fix x at all, with the encoder's error.
+    if np.isfinite(reg.along_track_sigma_m):
+        x_tol = max(det.x_tolerance_m, 2.5 * reg.along_track_sigma_m)
+    else:
+        x_tol = max(det.x_tolerance_m, det.x_tolerance_unfixed_m)
+    det = det.model_copy(update={"x_tolerance_m": x_tol})
     changes = detect_changes(
         ref, cmp_aligned, det, registration_error_m=_reg_error(reg), reference_planes=ref_map
     )
@@ -130,7 +145,7 @@ def compare(
     small = params.objects.min_partner_points
     cmp_groups = group_points(cmp_aligned, changes.comparison.changed, params.objects, small)
     ref_groups = group_points(ref, changes.reference.changed, params.objects, small)
-    anomalies, cmp_labels, ref_labels = build_anomalies(
+    objects = build_anomalies(
         cmp_aligned,
         changes.comparison.deviation_m,
         cmp_groups,
@@ -140,6 +155,13 @@ def compare(
         params.objects,
         chainage_origin_m=float(reference.origin[0]),
         in_envelope=env_mask,
+        comparison_line_spacing_m=estimate_line_spacing(cmp_aligned),
+        reference_line_spacing_m=estimate_line_spacing(ref.astype(np.float64)),
+    )
+    anomalies, cmp_labels, ref_labels = (
+        objects.anomalies,
+        objects.comparison_labels,
+        objects.reference_labels,
     )
     if env_mask is not None:
         anomalies, cmp_labels = _envelope_intrusions(
@@ -184,6 +206,7 @@ def compare(
         comparison_labels=cmp_labels,
         reference_labels=ref_labels,
         changes=changes,
+        unconfirmed_changes=objects.unconfirmed,
     )
 
 

@@ -62,7 +62,14 @@ class RegistrationParams(BaseModel):
     along_track_search_m: float = 0.20
     along_track_bin_m: float = 0.005
     along_track_smooth_m: float = 0.02
-    """Gaussian smoothing of the fixture profile, about one scan-line spacing."""
+    """Gaussian smoothing of the fixture profile; at least 0.6 scan-line spacings."""
+    along_track_min_windows: int = 3
+    along_track_max_sigma_m: float = 0.006
+    """The along-track fit is used only if its agreeing windows scatter less than this."""
+    along_track_max_scale: float = 0.005
+    """An along-track scale beyond 0.5 % is no encoder drift: the fit is not used."""
+    along_track_inlier_m: float = 0.006
+    """Windows whose shift lies within this of the fitted line agree with it."""
     translation_eps_m: float = 1e-4
     rotation_eps_rad: float = 1e-5
     global_fallback_voxel_m: float = 0.10
@@ -87,6 +94,8 @@ class RegistrationResult:
     n_inliers: int = 0
     alignment_error_m: float = 0.0
     """The part of ``rmse_m`` that is misalignment, not sensor noise (enters the LoD)."""
+    along_track_sigma_m: float = float("nan")
+    """Uncertainty (1 sigma) of x as fixed by the fixtures' windows (NaN: not fixed)."""
     eigenvalues: tuple[float, ...] = ()
     method: str = "prior+robust-icp"
     along_track_windows: int = 0
@@ -106,6 +115,9 @@ class RegistrationResult:
             "scale_x": self.scale_x,
             "n_inliers": self.n_inliers,
             "alignment_error_m": self.alignment_error_m,
+            "along_track_sigma_m": None
+            if not np.isfinite(self.along_track_sigma_m)
+            else self.along_track_sigma_m,
             "method": self.method,
             "along_track_windows": self.along_track_windows,
             "notes": list(self.notes),
@@ -169,26 +181,41 @@ def register(
     T = icp.T
     degenerate = icp.degenerate
     windows = 0
-    if params.along_track and ("x" in degenerate or "scale_x" in degenerate):
+    along_sigma = float("nan")
+    # Along-track always: even where ICP claims to see x (sparse lines give planes tilted by
+    # chance), the fixtures' ends are the honest witnesses of x.
+    if params.along_track:
         on_progress(0.85, "register: along-track")
         shift = _along_track(ref, _apply(T, cmp), params)
         windows = shift.windows
-        if shift.windows >= 1:
+        trusted = (
+            shift.windows >= params.along_track_min_windows
+            and shift.sigma_m <= params.along_track_max_sigma_m
+            and abs(shift.scale) <= params.along_track_max_scale
+        )
+        if trusted:
             notes.append(
-                f"along-track: {shift.windows} windows with fixtures, offset "
-                f"{shift.offset_m * 1000:.1f} mm, scale {shift.scale * 1e3:.3f} per mille"
+                f"along-track: {shift.windows} windows with fixtures agree within "
+                f"{shift.sigma_m * 1000:.1f} mm; offset {shift.offset_m * 1000:.1f} mm, "
+                f"scale {shift.scale * 1e3:.3f} per mille"
             )
             T = _compose_along_track(T, shift.offset_m, shift.scale, shift.centre_x)
-            degenerate = tuple(
-                a
-                for a in degenerate
-                if a not in ({"x", "scale_x"} if shift.windows >= 2 else {"x"})
-            )
+            # The fit's uncertainty: the windows' scatter over the root of their number.
+            along_sigma = shift.sigma_m / np.sqrt(shift.windows)
+            degenerate = tuple(a for a in degenerate if a not in {"x", "scale_x"})
             if params.estimate_shear:
                 T, shear_note = _along_track_shear(ref, cmp, T, params)
                 notes.append(shear_note)
         else:
-            notes.append("along-track: no fixtures to fix x; the encoder's value is kept")
+            # Sparse lines or few fixtures: the windows disagree. An estimate that cannot be
+            # trusted is worse than the encoder's, which stays (detection widens its x
+            # tolerance accordingly).
+            notes.append(
+                f"along-track: {shift.windows} agreeing windows, scatter "
+                f"{shift.sigma_m * 1000:.1f} mm: not trusted; x stays as before"
+            )
+            T = _keep_prior_along_x(T, T_init, cmp)
+            degenerate = tuple(sorted({*degenerate, "x"}))
     # RMS of point-to-plane residuals of 5 cm patch centroids: sensor noise averaged down, so
     # it measures the alignment of stable structure (changes are trimmed as outliers).
     cmp_patches = build_voxel_map(cmp, params.voxel_size_m)
@@ -212,6 +239,7 @@ def register(
         scale_x=scale,
         n_inliers=n_in,
         alignment_error_m=alignment_error,
+        along_track_sigma_m=along_sigma,
         eigenvalues=tuple(float(v) for v in icp.eigenvalues),
         method=method,
         along_track_windows=windows,
@@ -416,6 +444,39 @@ class _AlongTrack:
     windows: int
     structure_y_m: float = 0.0
     window_shifts_m: tuple[float, ...] = ()
+    sigma_m: float = float("nan")
+    """Scatter of the agreeing windows about the fit (robust standard deviation)."""
+
+
+def estimate_line_spacing(points: NDArray[np.float64]) -> float:
+    """Typical distance between scan lines along x (metres), from the points alone.
+
+    A 2D scanner on a mover samples x line by line, so the histogram of x is a comb whose
+    tooth spacing is speed / rotation rate: the strongest period between 4 mm and 20 cm of
+    the histogram's spectrum. (A line's own spread in x from the mover's motion during the
+    rotation blurs the teeth but leaves their period.)
+    """
+    pts = _subsample(points, 600_000, 7)
+    # One 40 degree sector about the cross-section's middle: a line sweeps it in a ninth of a
+    # rotation, so its points there share nearly one x even on a 360 degree scanner.
+    c = np.median(pts[:, 1:], axis=0)
+    ang = np.degrees(np.arctan2(pts[:, 2] - c[1], pts[:, 1] - c[0]))
+    sector = (np.floor((ang + 180.0) / 40.0).astype(np.int64)) % 9
+    best = int(np.argmax(np.bincount(sector, minlength=9)))
+    x = pts[sector == best, 0]
+    bin_m = 0.001
+    span = float(x.max() - x.min()) if len(x) else 0.0
+    if span < 0.5:
+        return 0.02
+    hist = np.bincount(((x - x.min()) / bin_m).astype(np.int64)).astype(np.float64)
+    hist -= gaussian_filter1d(hist, 100.0)  # remove the slow envelope (density, ends)
+    power = np.abs(np.fft.rfft(hist)) ** 2
+    freqs = np.fft.rfftfreq(len(hist), d=bin_m)
+    band = (freqs >= 1 / 0.20) & (freqs <= 1 / 0.004)
+    if not band.any():
+        return 0.02
+    f = freqs[band][int(np.argmax(power[band]))]
+    return float(1.0 / f)
 
 
 def _cell_keys(points: NDArray[np.float64], cell_m: float) -> NDArray[np.int64]:
@@ -478,7 +539,10 @@ def _along_track(
     bin_m = params.along_track_bin_m
     x_min, x_max = float(ref[:, 0].min()), float(ref[:, 0].max())
     n_bins = int(np.ceil((x_max - x_min) / bin_m)) + 1
-    smooth = params.along_track_smooth_m / bin_m
+    # Smooth over at least a scan-line spacing, or the profiles' sampling pattern (where the
+    # lines happen to fall) dominates the correlation instead of the fixtures.
+    spacing = estimate_line_spacing(ref)
+    smooth = max(params.along_track_smooth_m, 0.6 * spacing) / bin_m
     structure_y = float(np.mean(ref[~np.isin(cells, background), 1])) if len(ref) else 0.0
     prof_ref = _structure_profile(ref, background, x_min, n_bins, bin_m, cell, smooth)
     prof_cmp = _structure_profile(cmp_in_ref, background, x_min, n_bins, bin_m, cell, smooth)
@@ -507,17 +571,65 @@ def _along_track(
     w0 = np.asarray(weights)
     if len(c) < 3 or np.ptp(c) < params.along_track_window_m:
         # Too few windows for a slope: an offset only (robust: the weighted median).
-        return _AlongTrack(float(np.median(s)), 0.0, centre_x, len(c), structure_y, tuple(s))
-    X = np.stack([np.ones_like(c), c - centre_x], axis=1)
-    w = w0.copy()
-    beta = np.zeros(2)
-    for _ in range(10):
-        sw = np.sqrt(w)
-        beta = np.linalg.lstsq(X * sw[:, None], s * sw, rcond=None)[0]
-        res = s - X @ beta
-        k = max(0.003, 1.4826 * float(np.median(np.abs(res))))
-        w = w0 / (1 + (res / k) ** 2) ** 2
-    return _AlongTrack(float(beta[0]), float(beta[1]), centre_x, len(c), structure_y, tuple(s))
+        return _AlongTrack(
+            float(np.median(s)),
+            0.0,
+            centre_x,
+            len(c),
+            structure_y,
+            tuple(s),
+            params.along_track_inlier_m,
+        )
+    beta, inliers = _robust_line(c - centre_x, s, w0, params.along_track_inlier_m)
+    res = s[inliers] - (beta[0] + beta[1] * (c[inliers] - centre_x))
+    # Residuals of a line fitted through its own points understate the scatter: scale up by
+    # the degrees of freedom used (two for a line, one for an offset).
+    used = 2 if beta[1] != 0.0 else 1
+    dof = max(len(res) - used, 1)
+    sigma = float(1.4826 * np.median(np.abs(res)) * np.sqrt(len(res) / dof))
+    if len(res) < 3:
+        sigma = params.along_track_inlier_m
+    return _AlongTrack(
+        float(beta[0]),
+        float(beta[1]),
+        centre_x,
+        int(inliers.sum()),
+        structure_y,
+        tuple(s[inliers]),
+        sigma,
+    )
+
+
+def _robust_line(
+    x: NDArray[np.float64], s: NDArray[np.float64], w: NDArray[np.float64], tol_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """s ~ b0 + b1 x from window shifts with outliers (a moved object, a wrong peak).
+
+    Every pair of windows proposes a line; the one most windows agree with (within tol_m)
+    wins, then a weighted least-squares fit on its inliers. With a dozen windows that is a few
+    dozen candidates: exhaustive, no randomness.
+    """
+    n = len(x)
+    best = np.zeros(n, dtype=bool)
+    for i in range(n):
+        for j in range(i + 1, n):
+            if abs(x[j] - x[i]) < 1e-6:
+                continue
+            b1 = (s[j] - s[i]) / (x[j] - x[i])
+            b0 = s[i] - b1 * x[i]
+            inl = np.abs(s - (b0 + b1 * x)) <= tol_m
+            if inl.sum() > best.sum():
+                best = inl
+    if best.sum() < 4:
+        # Fewer than four windows on one line: two of them define any line, so a slope would
+        # be chance. The most agreed offset, no slope.
+        votes = [(np.abs(s - v) <= tol_m).sum() for v in s]
+        best = np.abs(s - s[int(np.argmax(votes))]) <= tol_m
+        return np.array([float(np.median(s[best])), 0.0]), best
+    X = np.stack([np.ones(best.sum()), x[best]], axis=1)
+    sw = np.sqrt(w[best])
+    beta = np.linalg.lstsq(X * sw[:, None], s[best] * sw, rcond=None)[0]
+    return beta, best
 
 
 def _best_lag(
@@ -575,6 +687,15 @@ def _along_track_shear(
     # ignores a window whose fixture moved.
     off_l = float(np.median(left.window_shifts_m))
     off_r = float(np.median(right.window_shifts_m))
+    spread = max(
+        float(np.median(np.abs(np.asarray(side.window_shifts_m) - off)))
+        for side, off in ((left, off_l), (right, off_r))
+    )
+    if spread > params.along_track_inlier_m:
+        return (
+            T,
+            f"along-track shear: the sides' windows disagree ({spread * 1e3:.1f} mm); not estimated",
+        )
     k = (off_l - off_r) / dy
     if abs(k) > 0.03:  # beyond 1.7 degrees of yaw: a mismatch, not a mount error
         return T, f"along-track shear {k * 1e3:.2f} per mille rejected as implausible"
@@ -582,6 +703,20 @@ def _along_track_shear(
     S[0, 1] = k
     S[0, 3] = 0.5 * (off_l + off_r) - k * 0.5 * (left.structure_y_m + right.structure_y_m)
     return S @ T, f"along-track shear {k * 1e3:.2f} mm per m of y (mount yaw)"
+
+
+def _keep_prior_along_x(
+    T: NDArray[np.float64], T_prior: NDArray[np.float64], cmp: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """T with its along-track scale and x position (at the cloud's centre) taken from the
+    prior: ICP's x is not evidence where the fixtures could not confirm it."""
+    out = T.copy()
+    centre = cmp.mean(axis=0)
+    out[0, 0] = T_prior[0, 0]
+    out[0, 3] += float(
+        (T_prior[0, :3] @ centre + T_prior[0, 3]) - (out[0, :3] @ centre + out[0, 3])
+    )
+    return out
 
 
 def _compose_along_track(

@@ -22,12 +22,16 @@ ERRORS = MoverParams(
 
 @lru_cache(maxsize=16)
 def corridor_pair(
-    changes: tuple[Change, ...] = (), seed: int = 0, speed: float = 0.5, rate: float = 20.0
+    changes: tuple[Change, ...] = (),
+    seed: int = 0,
+    speed: float = 0.5,
+    rate: float = 20.0,
+    length: float = 8.0,
 ) -> SimulatedPair:
-    """An 8 m corridor (brackets every 2.5 m, the paper's three pillars), 180 degrees."""
+    """A corridor (8 m: brackets every 2.5 m, the paper's three pillars), 180 degrees."""
     return simulate_pair(
         SimulationParams(
-            scene=SceneParams(kind="corridor", length_m=8.0),
+            scene=SceneParams(kind="corridor", length_m=length),
             sensor=SensorParams(rotation_hz=rate),
             reference_mover=MoverParams(speed_mps=speed),
             comparison_mover=ERRORS.model_copy(update={"speed_mps": speed}),

@@ -61,7 +61,8 @@ def test_a_25mm_move_is_found_as_displaced_in_place(
     displacement: tuple[float, float, float], speed: float, rate: float
 ) -> None:
     change = Change(kind="move", target="pillar_10", displacement_m=displacement)
-    pair = corridor_pair((change,), speed=speed, rate=rate)
+    # The paper's 15 m corridor: along x, registration needs its fixtures (six per wall).
+    pair = corridor_pair((change,), speed=speed, rate=rate, length=15.0)
     result = run(pair)
     truth = pair.truth["changes"][0]
     assert len(result.anomalies) == 1, [a.to_json_dict() for a in result.anomalies]
