@@ -58,7 +58,7 @@ class RegistrationParams(BaseModel):
     """Fix x (and scale) from fixtures when ICP finds x degenerate (tube scans only)."""
     estimate_shear: bool = True
     """Estimate an x-shift proportional to y (a slight mount yaw of the scanner)."""
-    along_track_window_m: float = 3.0
+    along_track_window_m: float = 2.0
     along_track_search_m: float = 0.20
     along_track_bin_m: float = 0.005
     along_track_smooth_m: float = 0.02

@@ -77,7 +77,8 @@ def test_known_rigid_transform_is_recovered_from_noisy_guesses(noise: np.ndarray
 
 
 def test_encoder_scale_offset_and_yaw_are_corrected_against_truth() -> None:
-    pair = corridor_pair(seed=3)
+    # The paper's 15 m corridor: six brackets a wall fix x, the scale and the yaw's shear.
+    pair = corridor_pair(seed=3, length=15.0)
     A_true = np.asarray(pair.truth["A_reference_comparison_true"])
     prior = np.eye(4)
     prior[:3, 3] = pair.comparison.origin - pair.reference.origin
@@ -86,7 +87,7 @@ def test_encoder_scale_offset_and_yaw_are_corrected_against_truth() -> None:
     after = mapping_rms(result.T_reference_comparison, A_true, pair.comparison.points)
     # The encoder alone is centimetres off (3 cm offset, 0.2 % scale); registration must do
     # far better: within 5 mm over the segment. (The 0.3 degree mount yaw shears x by 5 mm per
-    # metre of y; an 8 m corridor's six brackets fix that shear only to ~2 mm/m.)
+    # metre of y; the brackets of the two walls fix that shear to a few mm per metre.)
     assert before > 0.02
     assert after < 0.005, (before, after, result.notes)
     assert abs(result.scale_x - (A_true[0, 0] - 1)) < 1e-3
