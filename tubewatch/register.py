@@ -694,7 +694,8 @@ def _along_track_shear(
     if spread > params.along_track_inlier_m:
         return (
             T,
-            f"along-track shear: the sides' windows disagree ({spread * 1e3:.1f} mm); not estimated",
+            f"along-track shear: the sides' windows disagree ({spread * 1e3:.1f} mm); "
+            "not estimated",
         )
     k = (off_l - off_r) / dy
     if abs(k) > 0.03:  # beyond 1.7 degrees of yaw: a mismatch, not a mount error
