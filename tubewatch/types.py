@@ -68,8 +68,11 @@ class PointCloud:
         return PointCloud(pts, fields, self.origin.copy(), width=len(pts), height=1)
 
     def finite(self) -> PointCloud:
-        """The cloud without NaN / inf points (organisation is lost)."""
-        return self.select(self.finite_mask)
+        """The cloud without NaN / inf points (organisation is lost); itself if all are finite."""
+        mask = self.finite_mask
+        if mask.all() and self.height == 1:
+            return self
+        return self.select(mask)
 
     def absolute(self) -> NDArray[np.float64]:
         """(N, 3) float64 coordinates in the global frame."""
