@@ -15,7 +15,7 @@ venv-browser:
 	@bash scripts/bootstrap.sh --browser
 
 demo: venv
-	$(BIN)/tubewatch demo
+	$(BIN)/tubewatch demo --keep-running
 
 lint: venv
 	$(BIN)/ruff check $(LINT_DIRS)

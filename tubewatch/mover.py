@@ -21,7 +21,7 @@ import sys
 import time
 import uuid
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -179,6 +179,13 @@ class _Plan:
         if len(self.times_s) == 0:
             return 0.0
         return float(self.times_s[min(sequence, self.end_sequence - 1) - 1])
+
+
+def encode_run(lines: Sequence[ScanLine], odometry: Odometry) -> Iterator[bytes]:
+    """Every data frame of a run as :func:`stream_run` numbers them: 1, 2, ..., END_OF_RUN."""
+    plan = _Plan(lines, odometry)
+    for sequence in range(1, plan.end_sequence + 1):
+        yield plan.encode(sequence)
 
 
 # --- the client --------------------------------------------------------------------------------

@@ -1,0 +1,286 @@
+"""``tubewatch serve | token create | migrate | worker``: running the service.
+
+``main(argv)`` is what ``tubewatch <command> ...`` dispatches to. Embedded by default: the
+SQLite database, the local broker and the stored files all live under ``--data-dir``; set
+DATABASE_URL (PostgreSQL) and REDIS_URL to share them between machines instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+
+from backend.settings import Settings
+
+log = logging.getLogger("tubewatch.serve")
+
+
+def _settings(args: argparse.Namespace) -> Settings:
+    """Settings from the environment, with --data-dir exported for the worker processes."""
+    if getattr(args, "data_dir", None):
+        os.environ["TUBEWATCH_DATA_DIR"] = str(Path(args.data_dir).expanduser().resolve())
+    settings = Settings()
+    os.environ["TUBEWATCH_DATA_DIR"] = str(settings.data_path)
+    return settings
+
+
+def _describe(settings: Settings) -> str:
+    if settings.embedded:
+        return f"embedded: SQLite and a local broker in {settings.data_path}"
+    broker = "Redis" if settings.uses_redis else settings.celery_broker_url.split("://")[0]
+    return f"distributed: database {settings.sqlalchemy_url.split('@')[-1]}, broker {broker}"
+
+
+def _check_or_migrate(settings: Settings, migrate: bool | None) -> int:
+    from backend.db import UnmigratedDatabaseError, ensure_migrated, make_engine
+    from backend.db import migrate as run_migrations
+
+    # The embedded database belongs to this data directory alone: bring it up to date.
+    if migrate or (migrate is None and (settings.embedded or settings.auto_migrate)):
+        run_migrations(settings)
+        return 0
+    engine = make_engine(settings)
+    try:
+        ensure_migrated(settings, engine)
+    except UnmigratedDatabaseError as exc:
+        print(f"tubewatch: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        engine.dispose()
+    return 0
+
+
+# --- worker processes -------------------------------------------------------------------
+
+
+def _die_with_parent() -> None:
+    """In the child: receive SIGTERM when the parent dies (Linux), so no worker is orphaned."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def worker_command(concurrency: int, hostname: str | None = None) -> list[str]:
+    """The command line of a worker process (run as a module: the backend never imports it)."""
+    cmd = [sys.executable, "-m", "worker", "--concurrency", str(concurrency)]
+    if hostname:
+        cmd += ["--hostname", hostname]
+    return cmd
+
+
+def start_worker(
+    concurrency: int, hostname: str | None = None, log_path: Path | None = None
+) -> subprocess.Popen[bytes]:
+    out = log_path.open("ab") if log_path else None
+    return subprocess.Popen(
+        worker_command(concurrency, hostname),
+        env=os.environ.copy(),
+        stdout=out,
+        stderr=subprocess.STDOUT if out else None,
+        preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+    )
+
+
+def stop_process(process: subprocess.Popen[bytes], timeout_s: float = 30.0) -> None:
+    """SIGTERM (Celery's warm shutdown), then SIGKILL after ``timeout_s``."""
+    if process.poll() is not None:
+        return
+    process.terminate()
+    try:
+        process.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+class WorkerKeeper:
+    """Runs the worker subprocess beside the API and restarts it if it dies."""
+
+    def __init__(self, concurrency: int, log_path: Path | None) -> None:
+        self.concurrency, self.log_path = concurrency, log_path
+        self.hostname = f"tw-{uuid.uuid4().hex[:8]}@%h"
+        self.process = start_worker(concurrency, self.hostname, log_path)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="worker-keeper", daemon=True)
+        self._thread.start()
+
+    def _watch(self) -> None:
+        delay = 1.0
+        while not self._stop.wait(1.0):
+            code = self.process.poll()
+            if code is None:
+                continue
+            print(f"tubewatch: the worker exited ({code}); restarting in {delay:.0f} s", flush=True)
+            if self._stop.wait(delay):
+                return
+            delay = min(delay * 2, 60.0)
+            self.process = start_worker(self.concurrency, self.hostname, self.log_path)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        stop_process(self.process)
+
+
+# --- commands ---------------------------------------------------------------------------
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from backend.main import create_app
+
+    settings = _settings(args)
+    code = _check_or_migrate(settings, args.migrate)
+    if code:
+        return code
+    keeper = None
+    if args.workers > 0:
+        log_path = settings.data_path / "worker.log" if settings.embedded else None
+        keeper = WorkerKeeper(args.workers, log_path)
+    url = f"http://{args.host}:{args.port}"
+    print(f"TubeWatch API on {url} (OpenAPI: {url}/docs)", flush=True)
+    print(f"  {_describe(settings)}; {args.workers} worker process(es)", flush=True)
+    # uvicorn shuts down on SIGTERM / SIGINT, then raises the signal again for the handler
+    # that was there before it: make that one end this function cleanly, worker included.
+    previous = {sig: signal.signal(sig, _stop_serving) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
+    except _StopServingError:
+        pass
+    finally:
+        if keeper is not None:
+            keeper.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
+
+
+class _StopServingError(Exception):
+    pass
+
+
+def _stop_serving(signum: int, _frame: object) -> None:
+    raise _StopServingError(signal.Signals(signum).name)
+
+
+def create_admin_token(settings: Settings, role: str = "admin", name: str = "") -> str:
+    """A new token of ``role``; returns the secret (stored only as its sha256)."""
+    from backend.auth import create_token
+    from backend.db import make_engine, make_sessionmaker
+
+    engine = make_engine(settings)
+    try:
+        with make_sessionmaker(engine)() as session:
+            _, secret = create_token(session, role=role, name=name)
+            session.commit()
+    finally:
+        engine.dispose()
+    return secret
+
+
+def cmd_token_create(args: argparse.Namespace) -> int:
+    settings = _settings(args)
+    code = _check_or_migrate(settings, None)
+    if code:
+        return code
+    print(create_admin_token(settings, args.role, args.name or ""))
+    return 0
+
+
+def cmd_migrate(args: argparse.Namespace) -> int:
+    from backend.db import downgrade, migrate
+
+    settings = _settings(args)
+    if args.downgrade:
+        downgrade(settings, args.downgrade)
+        print(f"downgraded to {args.downgrade} ({_describe(settings)})")
+    else:
+        migrate(settings, args.revision)
+        print(f"migrated to {args.revision} ({_describe(settings)})")
+    return 0
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    settings = _settings(args)
+    code = _check_or_migrate(settings, None)
+    if code:
+        return code
+    print(f"TubeWatch worker, {_describe(settings)}", flush=True)
+    process = start_worker(args.concurrency)
+    try:
+        return process.wait()
+    except KeyboardInterrupt:
+        stop_process(process)
+        return 130
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tubewatch", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def data_dir(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--data-dir",
+            help="files, and in embedded mode the database and broker (default ./data, "
+            "or TUBEWATCH_DATA_DIR)",
+        )
+
+    serve = sub.add_parser("serve", help="the API and a worker")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    data_dir(serve)
+    serve.add_argument(
+        "--workers", type=int, default=1, help="concurrent comparisons of the worker (0: none)"
+    )
+    serve.add_argument(
+        "--migrate",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="migrate at start (default: yes for the embedded database, else no)",
+    )
+    serve.set_defaults(func=cmd_serve)
+
+    token = sub.add_parser("token", help="API tokens")
+    token_sub = token.add_subparsers(dest="token_command", required=True)
+    create = token_sub.add_parser("create", help="print a new token")
+    create.add_argument("--role", required=True, choices=("mover", "operator", "admin"))
+    create.add_argument("--name", default="")
+    data_dir(create)
+    create.set_defaults(func=cmd_token_create)
+
+    migrate = sub.add_parser("migrate", help="alembic upgrade head")
+    data_dir(migrate)
+    migrate.add_argument("--revision", default="head")
+    migrate.add_argument("--downgrade", metavar="REVISION", help="downgrade instead (e.g. base)")
+    migrate.set_defaults(func=cmd_migrate)
+
+    worker = sub.add_parser("worker", help="a Celery worker process")
+    data_dir(worker)
+    worker.add_argument("--concurrency", type=int, default=1)
+    worker.set_defaults(func=cmd_worker)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        return int(args.func(args))
+    except ValueError as exc:  # e.g. settings refusing a default secret
+        print(f"tubewatch: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

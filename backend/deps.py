@@ -1,0 +1,72 @@
+"""FastAPI dependencies: the session, the service context and the caller's token and role."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Query, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session
+
+from backend.auth import allows, authenticate
+from backend.context import ServiceContext
+from backend.models import ApiToken
+
+bearer = HTTPBearer(auto_error=False, description="`Authorization: Bearer tw_...`")
+
+
+def get_context(request: Request) -> ServiceContext:
+    return request.app.state.ctx
+
+
+ContextDep = Annotated[ServiceContext, Depends(get_context)]
+
+
+def get_session(ctx: ContextDep) -> Iterator[Session]:
+    with ctx.sessions() as session:
+        yield session
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def get_current_token(
+    session: SessionDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+) -> ApiToken:
+    """The caller's token; 401 without one or with an unknown or revoked one."""
+    challenge = {"WWW-Authenticate": "Bearer"}
+    if credentials is None or credentials.scheme.lower() != "bearer":
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing bearer token", challenge)
+    token = authenticate(session, credentials.credentials)
+    if token is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid or revoked token", challenge)
+    return token
+
+
+CurrentUser = Annotated[ApiToken, Depends(get_current_token)]
+
+
+def require(*roles: str) -> Callable[[ApiToken], ApiToken]:
+    """A dependency admitting the given roles (and admin); 403 for any other role."""
+
+    def check(token: CurrentUser) -> ApiToken:
+        if not allows(token.role, roles):
+            wanted = " or ".join((*roles, "admin") if "admin" not in roles else roles)
+            raise HTTPException(
+                status.HTTP_403_FORBIDDEN,
+                f"this needs the {wanted} role; the token is {token.role}",
+            )
+        return token
+
+    return check
+
+
+AdminUser = Annotated[ApiToken, Depends(require("admin"))]
+OperatorUser = Annotated[ApiToken, Depends(require("operator"))]
+MoverUser = Annotated[ApiToken, Depends(require("mover"))]
+
+
+Skip = Annotated[int, Query(ge=0, description="rows to skip")]
+Limit = Annotated[int, Query(ge=1, le=1000, description="rows to return")]

@@ -1,0 +1,254 @@
+"""Request and response schemas: XCreate in, XPublic out, XsPublic{data, count} for lists.
+
+Lengths in metres, times in seconds, datetimes in UTC (ISO 8601). Coordinates (centroid,
+bbox) are segment-local, in the reference scan's frame; ``chainage_m`` is tube chainage.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
+
+Role = Literal["mover", "operator", "admin"]
+ScanKind = Literal["reference", "comparison"]
+JobStatus = Literal["queued", "running", "done", "failed"]
+ReviewStatus = Literal["new", "acknowledged", "false_positive", "resolved"]
+
+
+class _Public(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+class Message(BaseModel):
+    detail: str
+
+
+# --- tokens -----------------------------------------------------------------------------
+
+
+class TokenCreate(BaseModel):
+    role: Role
+    name: str = Field(default="", max_length=200)
+
+
+class TokenPublic(_Public):
+    id: int
+    name: str
+    role: Role
+    created_at: datetime
+    last_used_at: datetime | None
+    revoked_at: datetime | None
+
+
+class TokenCreatedPublic(TokenPublic):
+    token: str = Field(description="The bearer secret; shown once, only its sha256 is stored.")
+
+
+class TokensPublic(BaseModel):
+    data: list[TokenPublic]
+    count: int
+
+
+# --- tubes and segments -----------------------------------------------------------------
+
+
+class TubeCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=200)
+    description: str = Field(default="", max_length=10_000)
+
+
+class TubePublic(_Public):
+    id: int
+    name: str
+    description: str
+    created_at: datetime
+    segment_count: int = 0
+
+
+class TubesPublic(BaseModel):
+    data: list[TubePublic]
+    count: int
+
+
+class SegmentCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=200)
+    chainage_start_m: float = Field(allow_inf_nan=False)
+    chainage_end_m: float = Field(allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SegmentCreate:
+        if self.chainage_end_m <= self.chainage_start_m:
+            raise ValueError(
+                f"chainage_end_m ({self.chainage_end_m}) must be greater than "
+                f"chainage_start_m ({self.chainage_start_m})"
+            )
+        return self
+
+
+class SegmentReference(BaseModel):
+    scan_id: int
+
+
+class SegmentPublic(_Public):
+    id: int
+    tube_id: int
+    name: str
+    chainage_start_m: float
+    chainage_end_m: float
+    reference_scan_id: int | None
+    created_at: datetime
+    length_m: float = 0.0
+    scan_count: int = 0
+    latest_comparison_id: int | None = None
+
+
+class SegmentsPublic(BaseModel):
+    data: list[SegmentPublic]
+    count: int
+
+
+class TubeInfoPublic(BaseModel):
+    """Tube geometry of a segment from its latest finished comparison (seed paper Sec. 3.3)."""
+
+    segment_id: int
+    comparison_id: int | None
+    measured_at: datetime | None
+    summary: dict[str, Any] | None = Field(
+        description="gradient, diameter, ovality, envelope clearance (the core's TubeProfile)"
+    )
+
+
+# --- scans ------------------------------------------------------------------------------
+
+
+class ScanPublic(_Public):
+    id: int
+    segment_id: int
+    kind: ScanKind
+    sha256: str
+    format: str
+    size_bytes: int
+    original_filename: str
+    point_count: int
+    finite_point_count: int
+    fields: dict[str, Any]
+    bbox_min: list[float]
+    bbox_max: list[float]
+    sensor: dict[str, Any]
+    mover_run_id: str | None
+    captured_at: datetime | None
+    uploaded_at: datetime
+    is_reference: bool = False
+
+
+class ScansPublic(BaseModel):
+    data: list[ScanPublic]
+    count: int
+
+
+# --- comparisons and anomalies ----------------------------------------------------------
+
+
+class ComparisonCreate(BaseModel):
+    scan_id: int
+    threshold_m: float | None = Field(default=None, gt=0, le=10, allow_inf_nan=False)
+    reference_scan_id: int | None = Field(
+        default=None, description="Defaults to the segment's current reference scan."
+    )
+    params: dict[str, Any] | None = Field(
+        default=None, description="PipelineParams as JSON; threshold_m, when given, wins."
+    )
+
+
+class ComparisonPublic(_Public):
+    id: int
+    segment_id: int
+    reference_scan_id: int
+    scan_id: int
+    status: JobStatus
+    progress: float
+    stage: str
+    threshold_m: float
+    params: dict[str, Any]
+    registration: dict[str, Any] | None
+    timings_s: dict[str, Any] | None
+    tube: dict[str, Any] | None = None
+    error: str | None
+    trigger: str
+    attempts: int
+    anomaly_count: int = 0
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+
+class ComparisonsPublic(BaseModel):
+    data: list[ComparisonPublic]
+    count: int
+
+
+class ScanUploadPublic(ScanPublic):
+    """The stored scan, and what the upload set off."""
+
+    duplicate: bool = Field(description="The same file was already a scan of this segment.")
+    became_reference: bool
+    comparison_queued: bool
+    comparison: ComparisonPublic | None
+    note: str = ""
+
+
+class AnomalyPublic(_Public):
+    id: int
+    comparison_id: int
+    segment_id: int
+    index: int
+    kind: str = Field(description="appeared | missing | displaced | intrusion")
+    centroid: list[float]
+    bbox_min: list[float]
+    bbox_max: list[float]
+    chainage_m: float
+    local_chainage_m: float
+    max_deviation_m: float
+    mean_deviation_m: float
+    n_points: int
+    n_points_comparison: int
+    n_points_reference: int
+    displacement_m: list[float] | None
+    notes: list[str]
+    severity: str = Field(description="low | medium | high | critical")
+    in_envelope: bool
+    review_status: ReviewStatus
+    reviewed_by: str | None
+    reviewed_at: datetime | None
+    review_note: str
+    created_at: datetime
+
+
+class AnomaliesPublic(BaseModel):
+    data: list[AnomalyPublic]
+    count: int
+
+
+class AnomalyReview(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    review_status: ReviewStatus = Field(
+        validation_alias=AliasChoices("status", "review_status"),
+        description="new | acknowledged | false_positive | resolved",
+    )
+    note: str = Field(default="", max_length=10_000)
+
+
+# --- health -----------------------------------------------------------------------------
+
+
+class HealthPublic(BaseModel):
+    status: Literal["ok", "degraded"]
+    mode: Literal["embedded", "distributed"]
+    database: str
+    migrations: str
+    broker: str
+    workers: int = Field(description="Worker processes seen within the staleness window.")
+    version: str

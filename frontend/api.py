@@ -1,0 +1,88 @@
+"""The viewer's only way to the data: the TubeWatch API over HTTP, authorised by a viewer ticket.
+
+The viewer holds no token and no secret. Each browser brings a ticket (the viewer link the
+dashboard got from ``POST /api/v1/comparisons/{id}/viewer-link``); the viewer passes it on in
+``X-Viewer-Ticket`` and the API decides.
+"""
+
+from __future__ import annotations
+
+import io
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+import numpy as np
+
+TICKET_HEADER = "X-Viewer-Ticket"
+ARRAYS = (
+    "reference_points",
+    "comparison_points",
+    "reference_deviation_m",
+    "comparison_deviation_m",
+    "reference_labels",
+    "comparison_labels",
+)
+
+
+class TicketRefusedError(Exception):
+    """The API did not accept the ticket (forged, expired, revoked) or has no such comparison."""
+
+
+@dataclass(frozen=True)
+class ViewerData:
+    """A comparison as the API returned it: the session JSON and the viewer NPZ's arrays."""
+
+    session: dict[str, Any]
+    arrays: dict[str, np.ndarray]
+
+
+class ViewerApi:
+    """A small client of the API's viewer routes, with a cache of recent NPZs by content hash."""
+
+    def __init__(self, base_url: str, timeout_s: float = 60.0, cache_size: int = 2) -> None:
+        self.base_url = base_url.rstrip("/")
+        self._http = httpx.Client(base_url=self.base_url, timeout=timeout_s)
+        self._cache: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
+        self._cache_size = cache_size
+        self._lock = threading.Lock()  # viser runs connect callbacks on a thread pool
+
+    def close(self) -> None:
+        self._http.close()
+
+    def session(self, ticket: str) -> dict[str, Any]:
+        """The comparison a ticket opens; raises :class:`TicketRefusedError` when it opens none."""
+        r = self._http.get("/api/v1/viewer/session", headers={TICKET_HEADER: ticket})
+        if r.status_code in (401, 403, 404, 409):
+            raise TicketRefusedError(_detail(r))
+        r.raise_for_status()
+        return r.json()
+
+    def load(self, ticket: str) -> ViewerData:
+        """Session and arrays; the arrays come from the cache when the NPZ's hash is known."""
+        session = self.session(ticket)
+        sha = session["viewer_sha256"]
+        with self._lock:
+            arrays = self._cache.get(sha)
+        if arrays is None:
+            r = self._http.get("/api/v1/viewer/viewer.npz", headers={TICKET_HEADER: ticket})
+            if r.status_code in (401, 403, 404, 409):
+                raise TicketRefusedError(_detail(r))
+            r.raise_for_status()
+            with np.load(io.BytesIO(r.content)) as npz:
+                arrays = {k: npz[k] for k in ARRAYS}
+        with self._lock:
+            self._cache[sha] = arrays
+            self._cache.move_to_end(sha)
+            while len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
+        return ViewerData(session, arrays)
+
+
+def _detail(r: httpx.Response) -> str:
+    try:
+        return str(r.json().get("detail", r.text))
+    except ValueError:
+        return r.text[:200]

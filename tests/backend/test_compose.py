@@ -1,0 +1,79 @@
+"""docker-compose.yml: `docker compose config` where the client exists, else its structure."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+import shutil
+import subprocess
+
+import pytest
+
+from tests.backend.stack import ROOT
+
+COMPOSE = ROOT / "docker-compose.yml"
+
+
+def _compose_client() -> list[str] | None:
+    if shutil.which("docker"):
+        probe = subprocess.run(["docker", "compose", "version"], capture_output=True)
+        if probe.returncode == 0:
+            return ["docker", "compose"]
+    if shutil.which("docker-compose"):
+        return ["docker-compose"]
+    return None
+
+
+def test_docker_compose_config_accepts_the_file() -> None:
+    client = _compose_client()
+    if client is None:
+        pytest.skip("no docker compose client here; the structure test below checks the file")
+    env = {**os.environ, "POSTGRES_PASSWORD": "a-real-secret"}
+    out = subprocess.run(
+        [*client, "-f", str(COMPOSE), "config", "-q"], env=env, capture_output=True
+    )
+    assert out.returncode == 0, out.stderr.decode()
+    refused = subprocess.run(
+        [*client, "-f", str(COMPOSE), "config", "-q"],
+        env={k: v for k, v in os.environ.items() if k != "POSTGRES_PASSWORD"},
+        capture_output=True,
+    )
+    assert refused.returncode != 0  # no default password
+
+
+def test_compose_structure_health_checks_prestart_and_volumes() -> None:
+    yaml = pytest.importorskip("yaml")
+    text = COMPOSE.read_text()
+    spec = yaml.safe_load(text)
+    services = spec["services"]
+    assert {"api", "worker", "postgres", "redis", "prestart"} <= set(services)
+    for name in ("api", "worker", "postgres", "redis"):
+        check = services[name]["healthcheck"]["test"]
+        assert check and check[0] in ("CMD", "CMD-SHELL"), name
+    # Migrations run once, before the API and the workers.
+    assert services["prestart"]["command"][-1] == "backend.prestart"
+    for name in ("api", "worker"):
+        deps = services[name]["depends_on"]
+        assert deps["prestart"]["condition"] == "service_completed_successfully"
+        assert deps["redis"]["condition"] == "service_healthy"
+        assert "tubewatch-data:/data" in services[name]["volumes"]
+        env = services[name]["environment"]
+        assert env["DATABASE_URL"].startswith("postgresql+psycopg://")
+        assert env["REDIS_URL"].startswith("redis://redis:")
+    assert services["prestart"]["depends_on"]["postgres"]["condition"] == "service_healthy"
+    assert set(spec["volumes"]) >= {"tubewatch-data", "postgres-data", "redis-data"}
+    # Every image built here comes from the Dockerfile beside it; commands name real modules.
+    assert (ROOT / services["api"]["build"]["dockerfile"]).is_file()
+    for name in ("api", "worker", "prestart"):
+        cmd = services[name]["command"]
+        module = cmd[cmd.index("-m") + 1]
+        assert importlib.util.find_spec(module) is not None, module
+    for line in (ROOT / "Dockerfile").read_text().splitlines():
+        if line.startswith("COPY "):
+            for source in line.split()[1:-1]:
+                assert (ROOT / source).exists(), source
+    # Interpolations are well formed, and the password has no default.
+    for var in re.findall(r"\$\{([^}]*)\}", text):
+        assert re.fullmatch(r"[A-Z_]+(:?[-?][^}]*)?", var), var
+    assert "${POSTGRES_PASSWORD:?" in text and "POSTGRES_PASSWORD:-" not in text

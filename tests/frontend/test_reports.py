@@ -1,0 +1,169 @@
+"""Reports of a comparison: the CSV table, the deviation profile against a plain loop, the PDF."""
+
+from __future__ import annotations
+
+import csv
+import io
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from backend.reports import (
+    CSV_COLUMNS,
+    ReportContext,
+    anomalies_csv,
+    comparison_pdf,
+    deviation_profile,
+    file_to_tube_m,
+)
+from backend.schemas import AnomalyPublic, ComparisonPublic, SegmentPublic
+
+NOW = datetime(2026, 3, 1, 12, 0, tzinfo=UTC)
+
+
+def _anomaly(i: int, **kw: object) -> AnomalyPublic:
+    data = dict(
+        id=10 + i,
+        comparison_id=1,
+        segment_id=1,
+        index=i,
+        kind="appeared",
+        centroid=[2.0 + i, 0.1, 0.2],
+        bbox_min=[1.9 + i, 0.05, 0.0],
+        bbox_max=[2.1 + i, 0.15, 0.3],
+        chainage_m=1002.0 + i,
+        local_chainage_m=2.0 + i,
+        max_deviation_m=0.045,
+        mean_deviation_m=0.03,
+        n_points=120,
+        n_points_comparison=120,
+        n_points_reference=0,
+        displacement_m=None,
+        notes=[],
+        severity="high",
+        in_envelope=False,
+        review_status="new",
+        reviewed_by=None,
+        reviewed_at=None,
+        review_note="",
+        created_at=NOW,
+    )
+    data.update(kw)
+    return AnomalyPublic.model_validate(data)
+
+
+def test_csv_has_one_row_per_anomaly_and_no_formulas() -> None:
+    rows = [
+        _anomaly(0),
+        _anomaly(1, review_status="acknowledged", reviewed_by="op", review_note="=HYPERLINK(1)"),
+    ]
+    table = list(csv.DictReader(io.StringIO(anomalies_csv(rows))))
+    assert list(table[0].keys()) == list(CSV_COLUMNS)
+    assert [r["anomaly_id"] for r in table] == ["10", "11"]
+    assert table[1]["review_status"] == "acknowledged" and table[1]["reviewed_by"] == "op"
+    assert table[0]["chainage_m"] == "1002.0000" and table[0]["max_deviation_mm"] == "45.0"
+    assert table[0]["size_x_m"] == "0.2000"
+    assert table[1]["review_note"] == "'=HYPERLINK(1)", "a spreadsheet must not run it"
+
+
+def _npz(path: Path, seed: int = 0) -> Path:
+    rng = np.random.default_rng(seed)
+    n, m = 30_000, 25_000
+    ref = (rng.random((n, 3)) * [10, 2, 3]).astype(np.float32)
+    cmp = (rng.random((m, 3)) * [10, 2, 3]).astype(np.float32)
+    ref_dev = rng.normal(0, 0.01, n).astype(np.float32)
+    cmp_dev = rng.normal(0, 0.01, m).astype(np.float32)
+    ref_dev[::7] = np.nan
+    np.savez(
+        path,
+        reference_points=ref,
+        comparison_points=cmp,
+        reference_deviation_m=ref_dev,
+        comparison_deviation_m=cmp_dev,
+        origin=np.array([500.0, 0.0, 0.0]),
+    )
+    return path
+
+
+def _plain(x: np.ndarray, dev: np.ndarray, edges: np.ndarray) -> tuple[list, list]:
+    peaks, p95s = [], []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        last = hi == edges[-1]
+        sel = (x >= lo) & ((x <= hi) if last else (x < hi)) & np.isfinite(dev)
+        a = np.sort(np.abs(dev[sel].astype(np.float64)) * 1000)
+        peaks.append(a[-1] if len(a) else None)
+        p95s.append(a[int(np.floor(0.95 * (len(a) - 1)))] if len(a) else None)
+    return peaks, p95s
+
+
+def test_deviation_profile_matches_a_plain_loop(tmp_path: Path) -> None:
+    path = _npz(tmp_path / "viewer.npz")
+    profile = deviation_profile(path, "sha-a", file_to_tube=0.0, threshold_m=0.02, bin_m=0.5)
+    with np.load(path) as npz:
+        cmp, ref = npz["comparison_points"], npz["reference_points"]
+        cmp_dev, ref_dev = npz["comparison_deviation_m"], npz["reference_deviation_m"]
+    lo = float(min(cmp[:, 0].min(), ref[:, 0].min()))
+    n_bins = len(profile.chainage_m)
+    edges = lo + 0.5 * np.arange(n_bins + 1)
+    peaks, p95s = _plain(cmp[:, 0], cmp_dev, edges)
+    ref_peaks, _ = _plain(ref[:, 0], ref_dev, edges)
+    assert np.allclose(profile.comparison_max_mm, np.round(peaks, 3))
+    assert np.allclose(profile.comparison_p95_mm, np.round(p95s, 3))
+    assert np.allclose(profile.reference_max_mm, np.round(ref_peaks, 3))
+    # Chainage: the NPZ origin's x (500 m) plus the local bin centres.
+    assert abs(profile.chainage_m[0] - (500.0 + lo + 0.25)) < 1e-3
+    assert profile.threshold_mm == 20.0 and profile.points == len(cmp) + len(ref)
+
+
+def test_file_to_tube_follows_the_segment() -> None:
+    assert file_to_tube_m(1000.0, 1015.0, (1000.2, 1014.9)) == 0.0, "files in tube chainage"
+    assert file_to_tube_m(1000.0, 1015.0, (0.1, 14.9)) == 1000.0, "files segment-local"
+
+
+def test_pdf_report_is_a_pdf(tmp_path: Path) -> None:
+    path = _npz(tmp_path / "viewer.npz", seed=1)
+    segment = SegmentPublic(
+        id=1,
+        tube_id=1,
+        name="S01",
+        chainage_start_m=500.0,
+        chainage_end_m=510.0,
+        reference_scan_id=1,
+        created_at=NOW,
+    )
+    comparison = ComparisonPublic(
+        id=7,
+        segment_id=1,
+        reference_scan_id=1,
+        scan_id=2,
+        status="done",
+        progress=1.0,
+        stage="done",
+        threshold_m=0.02,
+        params={},
+        registration={"rmse_m": 0.004, "converged": True, "method": "icp", "iterations": 12},
+        timings_s={"total": 3.0},
+        error=None,
+        trigger="upload",
+        attempts=1,
+        created_at=NOW,
+        started_at=NOW,
+        finished_at=NOW,
+    )
+    report = ReportContext(
+        tube_name="T1 <east>",
+        segment=segment,
+        comparison=comparison,
+        anomalies=[_anomaly(0), _anomaly(1, kind="missing")],
+        profile=deviation_profile(path, "sha-b", 0.0, 0.02),
+        tube_profile={
+            "chainage_m": [500.5, 501.5, None, 503.5],
+            "diameter_m": [3.5, 3.501, None, 3.499],
+            "gradient_percent": [0.1, 0.12, None, 0.09],
+        },
+    )
+    pdf = comparison_pdf(report)
+    assert pdf.startswith(b"%PDF-") and pdf.rstrip().endswith(b"%%EOF")
+    assert len(pdf) > 3000
+    assert b"TubeWatch comparison 7" in pdf  # the document title, in the info dictionary

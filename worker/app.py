@@ -1,0 +1,42 @@
+"""The Celery application of the worker: ``celery -A worker.app worker`` (or ``python -m worker``).
+
+The same task code runs on Redis (REDIS_URL) and on the embedded SQLite broker.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from celery import signals
+
+from backend.broker import make_celery, send_comparison
+from backend.settings import get_settings
+from worker.context import current_context
+
+log = logging.getLogger(__name__)
+
+settings = get_settings()
+app = make_celery(settings, main="tubewatch-worker")
+app.conf.include = ["worker.tasks"]
+
+_supervisor: dict[str, Any] = {}
+
+
+@signals.worker_ready.connect
+def _on_ready(sender: Any = None, **_: Any) -> None:
+    from worker.recovery import Supervisor
+
+    hostname = getattr(sender, "hostname", None) or "worker"
+    ctx = current_context()
+    supervisor = Supervisor(ctx, hostname, lambda cid: send_comparison(app, settings, cid))
+    supervisor.start()
+    _supervisor["current"] = supervisor
+    log.info("worker %s ready on queue %s", hostname, settings.queue_name)
+
+
+@signals.worker_shutdown.connect
+def _on_shutdown(**_: Any) -> None:
+    supervisor = _supervisor.pop("current", None)
+    if supervisor is not None:
+        supervisor.stop()

@@ -1,0 +1,416 @@
+"""The comparison job: claim the row, run the core pipeline, store everything in one go.
+
+The job table is the source of truth. A run first *claims* its row with one atomic UPDATE
+(queued, or running with a stale heartbeat); a second delivery of the same message finds the
+row claimed or done and does nothing. Results are written in one transaction that also checks
+the claim is still ours, and anomalies are unique per (comparison, index): however often the
+task runs, a comparison has one set of anomalies.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import sqlalchemy as sa
+
+from backend.alarms import on_comparison_done, on_comparison_failed
+from backend.models import Anomaly, Artefact, Comparison, Scan, Segment, utcnow
+from backend.storage import sha256_of
+from worker.context import WorkerContext
+
+log = logging.getLogger(__name__)
+
+VIEWER_KEYS = (
+    "reference_points",  # (N, 3) float32, reference-local (segment) frame
+    "comparison_points",  # (M, 3) float32, the aligned comparison, same frame
+    "reference_deviation_m",  # (N,) float32, NaN without support
+    "comparison_deviation_m",  # (M,) float32
+    "reference_labels",  # (N,) int32 anomaly index or -1
+    "comparison_labels",  # (M,) int32
+    "origin",  # (3,) float64, where the local frame's zero lies
+    "T_reference_comparison",  # (4, 4) float64
+    "chainage_start_m",  # () float64, the segment's start in the tube
+)
+
+# Loading takes the first slice of progress, storing the last; the core's own fraction between.
+LOAD_END, PIPELINE_END = 0.05, 0.9
+MAX_ATTEMPTS = 5
+
+
+class TransientError(Exception):
+    """The database or broker is unreachable for now; the task should be retried."""
+
+
+TRANSIENT = (sa.exc.OperationalError, sa.exc.InterfaceError, sa.exc.TimeoutError)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    status: str  # done | failed | skipped
+    detail: str = ""
+    messages: tuple[int, ...] = ()
+    """Webhook outbox rows written with the result, for the task to send."""
+
+
+def owner_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def claim(ctx: WorkerContext, comparison_id: int, owner: str, *, force: bool = False) -> str:
+    """Take the job: ``"claimed"``, or the status that made another run own it."""
+    now = utcnow()
+    stale = now - timedelta(seconds=ctx.settings.stale_after_s)
+    claimable = sa.or_(
+        Comparison.status == "queued",
+        sa.and_(
+            Comparison.status == "running",
+            sa.or_(Comparison.heartbeat_at.is_(None), Comparison.heartbeat_at < stale),
+        ),
+    )
+    if force:
+        claimable = sa.or_(claimable, Comparison.status.in_(("done", "failed")))
+    with ctx.sessions.begin() as session:
+        result = session.execute(
+            sa.update(Comparison)
+            .where(Comparison.id == comparison_id, claimable)
+            .values(
+                status="running",
+                owner=owner,
+                heartbeat_at=now,
+                started_at=now,
+                finished_at=None,
+                attempts=Comparison.attempts + 1,
+                progress=0.0,
+                stage="starting",
+                error=None,
+            )
+            .execution_options(synchronize_session=False)
+        )
+        if result.rowcount == 1:  # type: ignore[attr-defined]
+            return "claimed"
+        status = session.scalar(sa.select(Comparison.status).where(Comparison.id == comparison_id))
+    return status or "missing"
+
+
+class _Heartbeat:
+    """Refreshes the job's heartbeat while it runs, so recovery knows its owner is alive."""
+
+    def __init__(self, ctx: WorkerContext, comparison_id: int, owner: str) -> None:
+        self.ctx, self.comparison_id, self.owner = ctx, comparison_id, owner
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="job-heartbeat", daemon=True)
+
+    def __enter__(self) -> _Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.ctx.settings.heartbeat_interval_s):
+            try:
+                with self.ctx.sessions.begin() as session:
+                    session.execute(
+                        sa.update(Comparison)
+                        .where(Comparison.id == self.comparison_id, Comparison.owner == self.owner)
+                        .values(heartbeat_at=utcnow())
+                    )
+            except Exception:  # a missed beat is not fatal; a long outage makes it stale
+                log.warning("heartbeat of comparison %s failed", self.comparison_id, exc_info=True)
+
+
+def progress_writer(
+    ctx: WorkerContext, comparison_id: int, owner: str, min_interval_s: float = 0.5
+) -> Callable[[float, str], None]:
+    """An ``on_progress`` that updates the job row (throttled; stage changes always written)."""
+    last_time = [0.0]
+    last_stage = [""]
+
+    def on_progress(fraction: float, stage: str) -> None:
+        now = time.monotonic()
+        if stage == last_stage[0] and now - last_time[0] < min_interval_s:
+            return
+        last_time[0], last_stage[0] = now, stage
+        try:
+            with ctx.sessions.begin() as session:
+                session.execute(
+                    sa.update(Comparison)
+                    .where(Comparison.id == comparison_id, Comparison.owner == owner)
+                    .values(
+                        progress=float(min(max(fraction, 0.0), 1.0)),
+                        stage=stage[:64],
+                        heartbeat_at=utcnow(),
+                    )
+                )
+        except TRANSIENT:
+            log.warning("progress of comparison %s not written", comparison_id, exc_info=True)
+
+    return on_progress
+
+
+def tube_chainage(segment: Segment, reference_bbox_x: tuple[float, float], local_m: float) -> float:
+    """Tube chainage of a position whose chainage in the scan files' own x is ``local_m``.
+
+    Scans may come in tube coordinates (x is chainage: the reference's x-range lies within the
+    segment) or in segment coordinates (x starts at 0 at the segment's start): the segment's
+    ``chainage_start_m`` is added in the second case only.
+    """
+    centre = 0.5 * (reference_bbox_x[0] + reference_bbox_x[1])
+    if segment.chainage_start_m <= centre <= segment.chainage_end_m:
+        return local_m
+    return segment.chainage_start_m + local_m
+
+
+def _load_scan(ctx: WorkerContext, scan_id: int, path: str, sha256: str) -> Any:
+    from tubewatch.io import read_point_cloud
+
+    absolute = ctx.storage.absolute(path)
+    if not absolute.exists():
+        raise FileNotFoundError(f"the file of scan {scan_id} is missing from the store ({path})")
+    if sha256_of(absolute) != sha256:
+        raise ValueError(
+            f"the stored file of scan {scan_id} no longer matches its sha256 (corrupted or "
+            "replaced on disk); upload the scan again"
+        )
+    return read_point_cloud(absolute)
+
+
+def _write_viewer(path: Path, result: Any, chainage_start_m: float) -> None:
+    np.savez(
+        path,
+        reference_points=np.asarray(result.reference_points, dtype=np.float32),
+        comparison_points=np.asarray(result.aligned_comparison.points, dtype=np.float32),
+        reference_deviation_m=np.asarray(result.reference_deviation_m, dtype=np.float32),
+        comparison_deviation_m=np.asarray(result.comparison_deviation_m, dtype=np.float32),
+        reference_labels=np.asarray(result.reference_labels, dtype=np.int32),
+        comparison_labels=np.asarray(result.comparison_labels, dtype=np.int32),
+        origin=np.asarray(result.reference_origin, dtype=np.float64),
+        T_reference_comparison=np.asarray(
+            result.registration.T_reference_comparison, dtype=np.float64
+        ),
+        chainage_start_m=np.float64(chainage_start_m),
+    )
+
+
+def _write_json(path: Path, data: Any) -> None:
+    import json
+
+    path.write_text(json.dumps(data, allow_nan=False, indent=1))
+
+
+def _finite_or_none(value: Any) -> Any:
+    """JSON has no NaN: replace non-finite floats, recursively."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
+def run_comparison(ctx: WorkerContext, comparison_id: int, *, force: bool = False) -> Outcome:
+    """Run one comparison job to done or failed (or skip it when another run owns it).
+
+    Raises :class:`TransientError` when the database is unreachable; the job is then left
+    (or put back) queued for a retry.
+    """
+    owner = owner_name()
+    try:
+        claimed = claim(ctx, comparison_id, owner, force=force)
+    except TRANSIENT as exc:
+        raise TransientError(f"could not claim comparison {comparison_id}: {exc}") from exc
+    if claimed != "claimed":
+        log.info("comparison %s skipped: it is %s", comparison_id, claimed)
+        return Outcome("skipped", claimed)
+
+    try:
+        with _Heartbeat(ctx, comparison_id, owner):
+            return _run_claimed(ctx, comparison_id, owner)
+    except TRANSIENT as exc:
+        _release(ctx, comparison_id, owner)
+        raise TransientError(f"comparison {comparison_id}: {exc}") from exc
+
+
+def _run_claimed(ctx: WorkerContext, comparison_id: int, owner: str) -> Outcome:
+    from tubewatch.pipeline import PipelineParams, compare
+
+    with ctx.sessions() as session:
+        job = session.get(Comparison, comparison_id)
+        assert job is not None
+        if job.attempts > MAX_ATTEMPTS:
+            reason = f"gave up after {job.attempts - 1} attempts that did not finish"
+            return _fail(ctx, comparison_id, owner, reason)
+        segment = session.get(Segment, job.segment_id)
+        reference = session.get(Scan, job.reference_scan_id)
+        scan = session.get(Scan, job.scan_id)
+        assert segment is not None and reference is not None and scan is not None
+        params_json = dict(job.params)
+        ref_file = (reference.id, reference.path, reference.sha256)
+        cmp_file = (scan.id, scan.path, scan.sha256)
+        ref_x = (reference.bbox_min[0], reference.bbox_max[0])
+        session.expunge(segment)
+
+    on_progress = progress_writer(ctx, comparison_id, owner)
+    try:
+        on_progress(0.0, "load")
+        params = PipelineParams.model_validate(params_json)
+        ref_cloud = _load_scan(ctx, *ref_file)
+        cmp_cloud = _load_scan(ctx, *cmp_file)
+        on_progress(LOAD_END, "register")
+        result = compare(
+            ref_cloud,
+            cmp_cloud,
+            params,
+            on_progress=lambda f, s: on_progress(LOAD_END + (PIPELINE_END - LOAD_END) * f, s),
+        )
+        on_progress(PIPELINE_END, "store")
+        viewer = ctx.storage.write(
+            "artefacts", ".npz", lambda p: _write_viewer(p, result, segment.chainage_start_m)
+        )
+        tube_json = _finite_or_none(result.tube.to_json_dict())
+        tube_file = ctx.storage.write("artefacts", ".json", lambda p: _write_json(p, tube_json))
+    except TRANSIENT:
+        raise
+    except Exception as exc:  # bad data or a failing pipeline: the job fails with the reason
+        log.warning("comparison %s failed", comparison_id, exc_info=True)
+        return _fail(ctx, comparison_id, owner, _reason(exc))
+
+    anomalies = [
+        Anomaly(
+            comparison_id=comparison_id,
+            segment_id=segment.id,
+            index=int(a.id),
+            kind=a.kind,
+            centroid=[float(v) for v in a.centroid],
+            bbox_min=[float(v) for v in a.bbox_min],
+            bbox_max=[float(v) for v in a.bbox_max],
+            local_chainage_m=float(a.chainage_m),
+            chainage_m=tube_chainage(segment, ref_x, float(a.chainage_m)),
+            max_deviation_m=float(a.max_deviation_m),
+            mean_deviation_m=float(a.mean_deviation_m),
+            n_points=int(a.n_points),
+            n_points_comparison=int(a.n_points_comparison),
+            n_points_reference=int(a.n_points_reference),
+            displacement_m=[float(v) for v in a.displacement_m] if a.displacement_m else None,
+            notes=list(a.notes),
+            severity=str(a.severity),
+            in_envelope=bool(a.in_envelope),
+        )
+        for a in result.anomalies
+    ]
+    artefacts = [
+        Artefact(
+            comparison_id=comparison_id,
+            name="viewer",
+            path=viewer.path,
+            sha256=viewer.sha256,
+            size_bytes=viewer.size_bytes,
+            media_type="application/octet-stream",
+        ),
+        Artefact(
+            comparison_id=comparison_id,
+            name="tube",
+            path=tube_file.path,
+            sha256=tube_file.sha256,
+            size_bytes=tube_file.size_bytes,
+            media_type="application/json",
+        ),
+    ]
+    with ctx.sessions.begin() as session:
+        mine = session.execute(
+            sa.update(Comparison)
+            .where(
+                Comparison.id == comparison_id,
+                Comparison.owner == owner,
+                Comparison.status == "running",
+            )
+            .values(
+                status="done",
+                progress=1.0,
+                stage="done",
+                registration=_finite_or_none(result.registration.to_json_dict()),
+                timings_s=_finite_or_none(dict(result.timings_s)),
+                tube_summary=tube_json["summary"],
+                finished_at=utcnow(),
+                heartbeat_at=utcnow(),
+                error=None,
+            )
+        )
+        if mine.rowcount != 1:  # type: ignore[attr-defined]
+            # Another run took the job over (our heartbeat went stale); its results count.
+            session.rollback()
+            log.warning("comparison %s: claim lost before storing, results dropped", comparison_id)
+            return Outcome("skipped", "claim lost")
+        session.execute(sa.delete(Anomaly).where(Anomaly.comparison_id == comparison_id))
+        session.execute(sa.delete(Artefact).where(Artefact.comparison_id == comparison_id))
+        session.add_all([*anomalies, *artefacts])
+        # The alarm and its webhook outbox rows commit with the result, or not at all.
+        messages = on_comparison_done(session, comparison_id, anomalies, ctx.settings.public_url)
+    log.info("comparison %s done: %d anomalies", comparison_id, len(anomalies))
+    return Outcome("done", f"{len(anomalies)} anomalies", tuple(messages))
+
+
+def _reason(exc: BaseException) -> str:
+    from celery.exceptions import SoftTimeLimitExceeded
+
+    if isinstance(exc, SoftTimeLimitExceeded):
+        return "the comparison took longer than the task time limit"
+    text = str(exc).strip() or repr(exc)
+    if isinstance(exc, (ValueError, FileNotFoundError)):
+        return text[:4000]
+    return f"{type(exc).__name__}: {text}"[:4000]
+
+
+def _fail(ctx: WorkerContext, comparison_id: int, owner: str, reason: str) -> Outcome:
+    messages: list[int] = []
+    with ctx.sessions.begin() as session:
+        failed = session.execute(
+            sa.update(Comparison)
+            .where(Comparison.id == comparison_id, Comparison.owner == owner)
+            .values(status="failed", stage="failed", error=reason, finished_at=utcnow())
+        )
+        if failed.rowcount == 1:  # type: ignore[attr-defined]
+            messages = on_comparison_failed(session, comparison_id, reason, ctx.settings.public_url)
+    return Outcome("failed", reason, tuple(messages))
+
+
+def _release(ctx: WorkerContext, comparison_id: int, owner: str) -> None:
+    """Best effort: put a job back to queued after a transient error (else it goes stale)."""
+    try:
+        with ctx.sessions.begin() as session:
+            session.execute(
+                sa.update(Comparison)
+                .where(Comparison.id == comparison_id, Comparison.owner == owner)
+                .values(status="queued", stage="retrying", owner=None)
+            )
+    except Exception:
+        log.warning("could not release comparison %s", comparison_id, exc_info=True)
+
+
+def mark_failed(ctx: WorkerContext, comparison_id: int, reason: str) -> None:
+    """Fail a job whatever its owner (after the last retry); best effort."""
+    try:
+        with ctx.sessions.begin() as session:
+            failed = session.execute(
+                sa.update(Comparison)
+                .where(Comparison.id == comparison_id, Comparison.status.in_(("queued", "running")))
+                .values(status="failed", stage="failed", error=reason, finished_at=utcnow())
+            )
+            if failed.rowcount == 1:  # type: ignore[attr-defined]
+                # Sent by the webhook sweep (this path has no task to hand them to).
+                on_comparison_failed(session, comparison_id, reason, ctx.settings.public_url)
+    except Exception:
+        log.warning("could not mark comparison %s failed", comparison_id, exc_info=True)
