@@ -35,22 +35,39 @@ def run_module(name: str, quick: bool) -> dict[str, Any]:
     try:
         module = importlib.import_module(f"benchmarks.bench_{name}")
     except ModuleNotFoundError as exc:
-        if exc.name != f"benchmarks.bench_{name}":
-            raise
-        return {"status": "missing", "error": f"benchmarks/bench_{name}.py does not exist"}
+        if exc.name == f"benchmarks.bench_{name}":
+            return {"status": "missing", "error": f"benchmarks/bench_{name}.py does not exist"}
+        return _failure(exc, t0, "import")
+    except Exception as exc:  # a module that cannot even be imported is reported, not fatal
+        return _failure(exc, t0, "import")
     try:
         accepts_quick = "quick" in inspect.signature(module.run).parameters
         result = module.run(quick=quick) if accepts_quick else module.run()
     except Exception as exc:  # one broken benchmark must not lose the others' results
-        return {
-            "status": "failed",
-            "error": f"{type(exc).__name__}: {exc}",
-            "traceback": traceback.format_exc(),
-            "wall_s": time.perf_counter() - t0,
-        }
+        return _failure(exc, t0, "run")
     if not accepts_quick and quick:
         result = {**result, "note": "run() has no quick mode; ran in full"}
     return {"status": "ok", "wall_s": time.perf_counter() - t0, "result": result}
+
+
+def _failure(exc: Exception, t0: float, stage: str) -> dict[str, Any]:
+    return {
+        "status": "failed",
+        "error": f"{stage}: {type(exc).__name__}: {exc}",
+        "traceback": traceback.format_exc(),
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def _write(out: Path, records: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
+    """Write results.json and report.md (after every module, so a crash keeps what ran)."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(
+        json.dumps({"meta": meta, "benchmarks": records}, indent=2, default=float) + "\n"
+    )
+    text = report(records, meta)
+    (out / "report.md").write_text(text + "\n")
+    return text
 
 
 def _generic_markdown(name: str, result: dict[str, Any]) -> str:
@@ -109,6 +126,7 @@ def main() -> None:
         "core_fingerprint_start": core_fingerprint(),
     }
     records: dict[str, dict[str, Any]] = {}
+    text = ""
     for name in args.only or MODULES:
         print(f"== benchmark {name}", flush=True)
         records[name] = run_module(name, args.quick)
@@ -117,15 +135,10 @@ def main() -> None:
             print(f"== benchmark {name}: {status}: {records[name]['error']}", flush=True)
         else:
             print(f"== benchmark {name}: done in {records[name]['wall_s']:.0f} s", flush=True)
-    meta["wall_s"] = time.perf_counter() - t0
-    meta["loadavg_end"] = [round(v, 2) for v in os.getloadavg()]
-    meta["core_fingerprint_end"] = core_fingerprint()
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(
-        json.dumps({"meta": meta, "benchmarks": records}, indent=2, default=float) + "\n"
-    )
-    text = report(records, meta)
-    (args.out / "report.md").write_text(text + "\n")
+        meta["wall_s"] = time.perf_counter() - t0
+        meta["loadavg_end"] = [round(v, 2) for v in os.getloadavg()]
+        meta["core_fingerprint_end"] = core_fingerprint()
+        text = _write(args.out, records, meta)
     print(text)
     print(f"wrote {args.out / 'results.json'} and {args.out / 'report.md'}")
     sys.exit(1 if any(r["status"] == "failed" for r in records.values()) else 0)

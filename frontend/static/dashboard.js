@@ -82,6 +82,7 @@ async function start() {
     if (me.role === "mover") { signOut("This is a mover token; the dashboard needs an operator token."); return; }
     $("who").textContent = `${me.name} (${me.role})`;
     await loadTree();
+    await refreshRuns();
   } catch (err) {
     if (err.status !== 401) showSignIn(`Could not load: ${err.message}`);
     return;
@@ -146,9 +147,28 @@ async function refreshComparisons() {
   }
 }
 
+// A run in progress: where the mover is, what it has stored, what is being compared.
+async function refreshRuns() {
+  const runs = await api("/runs");
+  const body = $("runs-body");
+  if (!runs.data.length) { body.replaceChildren(make("p", { class: "muted" }, "No runs yet.")); return; }
+  body.replaceChildren(...runs.data.slice(0, 10).map((r) => {
+    const phase = r.error ? "failed" : r.ended ? "ended" : r.connected ? "streaming" : "waiting";
+    const badge = phase === "failed" ? "failed" : phase === "ended" ? "done" : "running";
+    const item = make("div", { class: "run", "data-run-id": r.run_id });
+    item.append(
+      make("span", { class: `badge status ${badge}` }, phase),
+      make("span", { class: "label" },
+        ` ${r.run_id.slice(0, 12)} | chainage ${(r.mover_chainage_m ?? 0).toFixed(1)} m | ` +
+        `${r.segments_done} segments | comparisons ${r.comparisons_queued} queued, ${r.comparisons_done} done`));
+    return item;
+  }));
+}
+
 async function poll() {
   if (!token() || document.hidden) return;
   try {
+    await refreshRuns();
     await refreshComparisons();
     if (state.selected !== null && state.detailStatus !== "done" && state.detailStatus !== "failed") {
       await showComparison(state.selected, false);

@@ -215,6 +215,11 @@ async def _exchange(url: str, token: str | None, frames: list[bytes]) -> tuple[l
             for frame in frames:
                 await ws.send(frame)
                 await asyncio.sleep(0.05)
+        except ConnectionClosed:
+            # The server may refuse (and close) before all frames are out; what it said before
+            # closing is still in the receive queue, read below.
+            pass
+        try:
             while True:
                 # Generous for the first answer (a loaded machine may take seconds), short once
                 # the server has spoken and only a close or silence can follow.
