@@ -21,6 +21,8 @@ from numpy.typing import NDArray
 
 MATCH_MARGIN_M = 0.05
 """A detection's box is grown by this much before it is tested against a truth box."""
+SAMPLABLE_TOL_M = 1e-6
+"""Line spacing and object size closer than this count as equal (not samplable)."""
 LOCATE_MARGIN_M = 0.05
 """A false alarm sits on a part when its centre lies within this distance of the part's box."""
 
@@ -239,11 +241,13 @@ def is_samplable(
     speed_mps: float, rotation_hz: float, object_size_m: float, move_along_x_m: float = 0.0
 ) -> bool:
     """The issue's rule: the line spacing is smaller than the object and, for a move with a
-    component along x, smaller than that component."""
+    component along x, smaller than that component. "Smaller" by more than SAMPLABLE_TOL_M, so
+    sizes that went through float arithmetic (4.075 - 4.025) do not flip an equality."""
     spacing = line_spacing_m(speed_mps, rotation_hz)
-    if not spacing < object_size_m:
+    if not spacing < object_size_m - SAMPLABLE_TOL_M:
         return False
-    return not (abs(move_along_x_m) > 0.0 and not spacing < abs(move_along_x_m))
+    move = abs(move_along_x_m)
+    return not (move > 0.0 and not spacing < move - SAMPLABLE_TOL_M)
 
 
 def mapping_error_m(

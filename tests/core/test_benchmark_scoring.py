@@ -125,6 +125,8 @@ def test_locate_outside_everything_names_the_nearest_part() -> None:
         (0.5, 20, 0.05, 0.0, True),  # the same lines suffice for a move along y
         (1.7, 20, 0.05, 0.0, False),  # 85 mm lines miss a 5 cm pillar
         (1.7, 40, 0.05, 0.0, True),  # 42.5 mm lines
+        (1.0, 20, 1.05 - 1.0, 0.0, False),  # 50 mm lines, a 50 mm pillar's float width
+        (1.0, 40, 0.05, 0.1 - 0.075, False),  # 25 mm lines, a 25 mm move's float length
     ],
 )
 def test_samplable_rule(
