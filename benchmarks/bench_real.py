@@ -27,20 +27,10 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.evaluate import fmt, markdown_table, pose_error
 from tubewatch.io import read_point_cloud
-from tubewatch.register import RegistrationParams, register
+from tubewatch.register import OUTDOOR_SCAN_PARAMS, register
 
 ROOT = Path(__file__).resolve().parents[1]
-PARAMS = RegistrationParams(
-    voxel_size_m=0.25,
-    estimate_scale=False,
-    along_track=False,
-    max_correspondence_m=1.0,
-    final_correspondence_m=0.5,
-    robust_scale_m=0.3,
-    final_robust_scale_m=0.1,
-    degeneracy_threshold=1e-4,
-)
-"""Outdoor scans tens of metres across: a 25 cm voxel, wide gates, rigid (no scale, no fixtures)."""
+PARAMS = OUTDOOR_SCAN_PARAMS
 N_GUESSES = 8
 GUESS_TRANSLATION_M = 0.5
 GUESS_ROTATION_DEG = 3.0

@@ -75,6 +75,20 @@ class RegistrationParams(BaseModel):
     global_fallback_voxel_m: float = 0.10
 
 
+OUTDOOR_SCAN_PARAMS = RegistrationParams(
+    voxel_size_m=0.25,
+    estimate_scale=False,
+    along_track=False,
+    max_correspondence_m=1.0,
+    final_correspondence_m=0.5,
+    robust_scale_m=0.3,
+    final_robust_scale_m=0.1,
+    degeneracy_threshold=1e-4,
+)
+"""For scans that are not of a tube (e.g. ../shared/data/real-registration, outdoor scans tens of
+metres across): a 25 cm voxel, wide gates, rigid (no along-track scale, no fixtures to fix x)."""
+
+
 @dataclass(frozen=True)
 class RegistrationResult:
     """Outcome of :func:`register`.

@@ -7,19 +7,10 @@ import pytest
 
 from tests.core.sim_cases import corridor_pair
 from tubewatch.io import read_point_cloud
-from tubewatch.register import RegistrationParams, register
+from tubewatch.register import OUTDOOR_SCAN_PARAMS, RegistrationParams, register
 from tubewatch.types import PointCloud
 
-GENERIC = RegistrationParams(
-    voxel_size_m=0.25,
-    estimate_scale=False,
-    along_track=False,
-    max_correspondence_m=1.0,
-    final_correspondence_m=0.5,
-    robust_scale_m=0.3,
-    final_robust_scale_m=0.1,
-    degeneracy_threshold=1e-4,
-)
+GENERIC = OUTDOOR_SCAN_PARAMS
 
 
 def rigid(rx: float, ry: float, rz: float, t: tuple[float, float, float]) -> np.ndarray:
