@@ -25,7 +25,6 @@ Run: ``python -m benchmarks.bench_accuracy [--quick] [--out results.json]``.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from dataclasses import dataclass
@@ -37,6 +36,7 @@ import numpy as np
 from benchmarks.evaluate import (
     category_points,
     core_fingerprint,
+    emit,
     fmt,
     is_samplable,
     line_spacing_m,
@@ -460,11 +460,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="a few cells only")
     parser.add_argument("--out", type=Path, help="write the JSON results here")
     args = parser.parse_args()
-    result = run(quick=args.quick)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=2, default=float) + "\n")
-    print(result["markdown"])
+    emit(run(quick=args.quick), args.out)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ Run: ``python -m benchmarks.bench_real [--quick] [--out results.json]``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import time
@@ -25,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from benchmarks.evaluate import fmt, markdown_table, pose_error
+from benchmarks.evaluate import emit, fmt, markdown_table, pose_error
 from tubewatch.io import read_point_cloud
 from tubewatch.register import OUTDOOR_SCAN_PARAMS, register
 
@@ -145,11 +144,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="two guesses only")
     parser.add_argument("--out", type=Path, help="write the JSON results here")
     args = parser.parse_args()
-    result = run(quick=args.quick)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=2, default=float) + "\n")
-    print(result["markdown"])
+    emit(run(quick=args.quick), args.out)
 
 
 if __name__ == "__main__":

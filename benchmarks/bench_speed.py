@@ -41,6 +41,7 @@ from benchmarks.evaluate import (
     SimpleDetection,
     category_points,
     core_fingerprint,
+    emit,
     fmt,
     mapping_error_m,
     markdown_table,
@@ -419,11 +420,7 @@ def main() -> None:
         if args.out:
             args.out.write_text(json.dumps(result) + "\n")
         return
-    result = run(quick=args.quick)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=2, default=float) + "\n")
-    print(result["markdown"])
+    emit(run(quick=args.quick), args.out)
 
 
 if __name__ == "__main__":

@@ -12,8 +12,10 @@ Detections are anything with ``kind``, ``bbox_min`` and ``bbox_max`` (metres, re
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -308,3 +310,11 @@ def core_fingerprint() -> str:
     for path in sorted(root.rglob("*.py")):
         digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
     return digest.hexdigest()[:12]
+
+
+def emit(result: Mapping[str, Any], out: Path | None) -> None:
+    """A benchmark's ending: the JSON results to ``out`` (when given), its markdown to stdout."""
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2, default=float) + "\n")
+    print(result["markdown"])
