@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 BIN := $(VENV)/bin
 
-LINT_DIRS := $(wildcard tubewatch backend worker frontend tests benchmarks migrations)
+LINT_DIRS := $(wildcard tubewatch apps backend worker frontend tests benchmarks migrations)
 
 .PHONY: venv venv-browser demo test lint format bench clean
 

@@ -283,7 +283,7 @@ def _drop_if_unreferenced(ctx: ServiceContext, session: Session, path: str, crea
 
 def pipeline_params(threshold_m: float | None, params: dict[str, Any] | None) -> dict[str, Any]:
     """Validated PipelineParams as stored JSON (defaults from the core, threshold applied)."""
-    from tubewatch.pipeline import PipelineParams
+    from tubewatch.compare.pipeline import PipelineParams
 
     try:
         validated = PipelineParams.model_validate(params or {})

@@ -43,7 +43,7 @@ from backend.ingest import ReceivedUpload
 from backend.models import ApiToken, Comparison, Scan, Segment, Tube
 from backend.services import enqueue, ingest_scan
 from backend.storage import sha256_of
-from tubewatch.protocol import (
+from tubewatch.scan.protocol import (
     HEADER,
     HEADER_SIZE,
     EndOfRunFrame,
@@ -134,7 +134,7 @@ class CutSegment:
     segment_id: int
     name: str
     partial: bool
-    cloud: Any  # tubewatch.types.PointCloud, local to the segment start
+    cloud: Any  # tubewatch.scan.types.PointCloud, local to the segment start
 
 
 @dataclass
@@ -157,8 +157,8 @@ class RunIngest:
     """A segment could not be stored: the next connection rebuilds the run from the journal."""
 
     def __post_init__(self) -> None:
-        from tubewatch.assemble import StreamAssembler
-        from tubewatch.segmenter import Segmenter
+        from tubewatch.scan.assemble import StreamAssembler
+        from tubewatch.scan.segmenter import Segmenter
 
         self.assembler = StreamAssembler(
             self.header.assemble_params(),
@@ -352,7 +352,7 @@ def _state_dict(state: StreamState) -> dict[str, Any]:
 
 def _canonical(cloud: Any) -> Any:
     """The points in (line, time) order, so a segment's file does not depend on batching."""
-    from tubewatch.types import PointCloud
+    from tubewatch.scan.types import PointCloud
 
     fields = cloud.fields
     if "line" not in fields or "timestamp_s" not in fields:

@@ -17,7 +17,8 @@ changed run; and unchanged runs; 0.3 and 1.0 m/s at 20 Hz.
 Scores (benchmarks/evaluate.py): a change is found when an anomaly's box grown by 5 cm meets its
 truth box before or after; an anomaly matching no change is a false alarm, named by the part it
 sits on; registration error is the RMS of |A_est p - A_true p| over the comparison points and over
-the comparison points on fixtures; time is ``timings_s["total"]`` of ``tubewatch.pipeline.compare``.
+the comparison points on fixtures; time is ``timings_s["total"]`` of
+``tubewatch.compare.pipeline.compare``.
 
 Run: ``python -m benchmarks.bench_accuracy [--quick] [--out results.json]``.
 """
@@ -44,7 +45,7 @@ from benchmarks.evaluate import (
     markdown_table,
     score_run,
 )
-from tubewatch.pipeline import PipelineParams, compare
+from tubewatch.compare.pipeline import PipelineParams, compare
 from tubewatch.simulate import (
     Change,
     MoverParams,

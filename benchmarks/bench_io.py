@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from tubewatch.io import read_point_cloud, write_point_cloud
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 POINTS = 1_800_000
 RUNS = 5

@@ -1,9 +1,10 @@
 """Registration of a real LiDAR scan pair that no one on this project wrote (../shared/data).
 
 ``real-registration/``: source.ply into target.ply, with the given pose T_target_source (an
-estimate, within about 2 cm and 0.2 degrees of another project's). ``tubewatch.register.register``
-runs from the identity and from noisy starting guesses around the given pose (each 0.5 m away in
-a random direction and turned 3 degrees about a random axis); the error of each result against
+estimate, within about 2 cm and 0.2 degrees of another project's).
+``tubewatch.compare.register.register`` runs from the identity and from noisy starting guesses
+around the given pose (each 0.5 m away in a random direction and turned 3 degrees about a
+random axis); the error of each result against
 the given pose is reported. Goal: within 5 cm and 0.5 degrees.
 
 The shared folder is ``$TUBEWATCH_SHARED_DIR`` or ``shared`` beside the checkout.
@@ -25,8 +26,8 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from benchmarks.evaluate import emit, fmt, markdown_table, pose_error
+from tubewatch.compare.register import OUTDOOR_SCAN_PARAMS, register
 from tubewatch.io import read_point_cloud
-from tubewatch.register import OUTDOOR_SCAN_PARAMS, register
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = OUTDOOR_SCAN_PARAMS

@@ -245,7 +245,7 @@ def _max_overlap(jobs: list[dict]) -> int:
 def _big_scan(pair: dict, out: Path, target_bytes: int = 25_000_000) -> Path:
     """A valid PCD of ~25 MB (xyz float32): the simulated points, repeated with jitter."""
     from tubewatch.io import read_point_cloud, write_point_cloud
-    from tubewatch.types import PointCloud
+    from tubewatch.scan.types import PointCloud
 
     pts = read_point_cloud(pair["reference"]).finite().points
     n = math.ceil(target_bytes / 12)

@@ -12,7 +12,7 @@ import statistics
 import time
 from typing import Any
 
-from tubewatch.assemble import assemble
+from tubewatch.scan.assemble import assemble
 from tubewatch.simulate import MoverParams, SceneParams, SensorParams, simulate_run
 
 REPEATS = 3

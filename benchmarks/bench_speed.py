@@ -11,7 +11,8 @@ Each method runs in a fresh subprocess (``--worker``), which reads the pair, run
 ``repeats`` times and reports its timings and peak memory: the peak RSS (VmHWM, see ``_rss_mb``)
 of that process, so it includes the interpreter, the imports and the loaded pair; the value right
 after loading is reported too. TubeWatch's time is ``timings_s["total"]`` of
-``tubewatch.pipeline.compare``; the baseline's its own total; medians over the repeats. All are
+``tubewatch.compare.pipeline.compare``; the baseline's its own total; medians over the repeats.
+All are
 scored against the truth on the same pair, and on three accuracy cells of bench_accuracy
 (unchanged and pillars moved 5 cm along y at 20 Hz, 1.0 m/s; pillar_10 moved 5 cm along x at
 40 Hz, 1.0 m/s) so speed is compared with like accuracy.
@@ -47,8 +48,8 @@ from benchmarks.evaluate import (
     markdown_table,
     score_run,
 )
+from tubewatch.compare.pipeline import PipelineParams, compare
 from tubewatch.io import read_point_cloud, write_point_cloud
-from tubewatch.pipeline import PipelineParams, compare
 from tubewatch.simulate import (
     Change,
     MoverParams,

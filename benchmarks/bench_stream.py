@@ -59,7 +59,7 @@ def _simulate(length_m: float, seed: int, changes: tuple = ()) -> Any:
 
 
 def _stream(base: str, token: str, tube_id: int, run: Any, speed: float | None) -> Any:
-    from tubewatch.mover import header_for_simulation, stream_run
+    from apps.mover import header_for_simulation, stream_run
 
     header = header_for_simulation(run, tube_id=str(tube_id))
     return asyncio.run(
@@ -94,14 +94,14 @@ def _ingest(dep: _Deployment, http: httpx.Client, tokens: dict[str, str], quick:
 def _server_path(run: Any) -> dict:
     """The same ingest without the network and the client: decode, validate, journal (fsync),
     assemble, cut and store, in this process, to tell the server's cost from the link's."""
+    from apps.mover import encode_run, header_for_simulation
     from backend.cli import create_admin_token
     from backend.context import ServiceContext
     from backend.db import migrate
     from backend.models import Segment, Tube
     from backend.settings import Settings
     from backend.stream import RunRegistry
-    from tubewatch.mover import encode_run, header_for_simulation
-    from tubewatch.protocol import decode_frame
+    from tubewatch.scan.protocol import decode_frame
 
     with tempfile.TemporaryDirectory(prefix="tw-bench-path-") as tmp:
         settings = Settings(data_dir=Path(tmp), database_url=None, redis_url=None)

@@ -7,7 +7,7 @@ it is named by the scene part it sits on (the truth's ``objects`` boxes), so a r
 "false alarm on bracket_L03" rather than "at x = 6.2 m".
 
 Detections are anything with ``kind``, ``bbox_min`` and ``bbox_max`` (metres, reference frame):
-:class:`tubewatch.objects.Anomaly` and the Open3D baseline's detections alike.
+:class:`tubewatch.compare.objects.Anomaly` and the Open3D baseline's detections alike.
 """
 
 from __future__ import annotations

@@ -245,7 +245,7 @@ def run_comparison(ctx: WorkerContext, comparison_id: int, *, force: bool = Fals
 
 
 def _run_claimed(ctx: WorkerContext, comparison_id: int, owner: str) -> Outcome:
-    from tubewatch.pipeline import PipelineParams, compare
+    from tubewatch.compare.pipeline import PipelineParams, compare
 
     with ctx.sessions() as session:
         job = session.get(Comparison, comparison_id)

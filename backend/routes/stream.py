@@ -36,7 +36,7 @@ from backend.stream import (
     run_summary,
     write_json_atomic,
 )
-from tubewatch.protocol import (
+from tubewatch.scan.protocol import (
     EndOfRunFrame,
     ErrorCode,
     Frame,
@@ -245,7 +245,7 @@ async def _refuse(websocket: WebSocket, err: StreamRefusedError) -> None:
 
 def _replay_bag(ctx: ServiceContext, bag: Any, header: Any, token_id: int) -> None:
     """Feed a bag's frames to the run, in batches, as the WebSocket route would."""
-    from tubewatch.mover import encode_run
+    from apps.mover import encode_run
 
     run: RunIngest | None = None
     try:
@@ -277,8 +277,8 @@ def _replay_bag(ctx: ServiceContext, bag: Any, header: Any, token_id: int) -> No
 
 
 def _read_bag(path: Any, tube_id: int, filename: str) -> tuple[Any, Any]:
+    from apps.mover import header_for_rosbag
     from tubewatch.io.rosbag import RosbagError, read_rosbag
-    from tubewatch.mover import header_for_rosbag
 
     try:
         bag = read_rosbag(path)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 SENSOR_YZ = np.array([0.0, 1.2])
 RADIUS_M = 1.2

@@ -29,7 +29,7 @@ from sqlalchemy.engine import make_url
 from backend.db import make_engine, make_sessionmaker, migrate
 from backend.settings import Settings
 from tubewatch.io import write_point_cloud
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 ROOT = Path(__file__).resolve().parents[2]
 MODES = (

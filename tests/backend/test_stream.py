@@ -17,6 +17,7 @@ import httpx
 import numpy as np
 import pytest
 
+from apps.mover import StreamError, stream_simulated
 from backend.models import Scan
 from tests.backend.stack import (
     MODES,
@@ -28,8 +29,7 @@ from tests.backend.stack import (
 )
 from tests.e2e.test_service_e2e import Served
 from tubewatch.io import read_point_cloud
-from tubewatch.mover import StreamError, stream_simulated
-from tubewatch.protocol import (
+from tubewatch.scan.protocol import (
     HEADER,
     MAGIC,
     ErrorCode,

@@ -1,4 +1,4 @@
-"""tubewatch.assemble: scan lines + odometry -> cloud, and the streaming variant."""
+"""tubewatch.scan.assemble: scan lines + odometry -> cloud, and the streaming variant."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tubewatch.assemble import (
+from tubewatch.scan.assemble import (
     AssembleParams,
     MountParams,
     StreamAssembler,
@@ -20,8 +20,8 @@ from tubewatch.assemble import (
     rpy_to_matrix,
     slerp_wxyz,
 )
+from tubewatch.scan.types import Odometry, PointCloud, ScanLine
 from tubewatch.simulate import MoverParams, SceneParams, SensorParams, simulate_run
-from tubewatch.types import Odometry, PointCloud, ScanLine
 
 DT = 1.0 / 75_000
 
@@ -82,7 +82,7 @@ def test_nan_inf_and_out_of_range_returns_are_dropped_and_counted(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     ranges = [0.01, 0.5, math.nan, math.inf, 11.0, 5.0, -1.0, 10.0]
-    caplog.set_level(logging.INFO, logger="tubewatch.assemble")
+    caplog.set_level(logging.INFO, logger="tubewatch.scan.assemble")
     result = assemble_with_stats([line(0.0, ranges, da=0.1)], still(0.0))
     r = np.linalg.norm(result.cloud.points[:, 1:], axis=1)
     np.testing.assert_allclose(r, [0.5, 5.0, 10.0], rtol=1e-6)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tubewatch.cli import main
+from apps.cli import main
 
 
 def test_info_prints_the_json_contract(shared_data: Path, capsys) -> None:  # noqa: ANN001
@@ -29,7 +29,7 @@ def test_info_on_a_broken_file_names_the_problem(tmp_path: Path, capsys) -> None
 
 def test_simulate_then_compare_writes_the_contract(tmp_path: Path) -> None:
     """The installed entry point, end to end: simulate a moved pillar, compare, read the JSON."""
-    exe = [sys.executable, "-m", "tubewatch.cli"]
+    exe = [sys.executable, "-m", "apps.cli"]
     sim = tmp_path / "sim"
     subprocess.run(
         [

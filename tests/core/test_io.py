@@ -23,7 +23,7 @@ from tubewatch.io import (
 )
 from tubewatch.io import lzf as lzf_mod
 from tubewatch.io._common import atomic_write
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 o3d = pytest.importorskip("open3d")
 

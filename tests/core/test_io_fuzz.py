@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from tubewatch.io import PointCloudFormatError, read_point_cloud, write_point_cloud
 from tubewatch.io import lzf as lzf_mod
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 # Deterministic so the suite gives the same answer every run; each test stays under seconds.
 FUZZ = settings(

@@ -14,7 +14,7 @@ import pytest
 
 from tubewatch.io import PointCloudFormatError, read_point_cloud, write_point_cloud
 from tubewatch.io import lzf as lzf_mod
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 HEADER = {
     "VERSION": "0.7",

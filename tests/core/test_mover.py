@@ -20,9 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tubewatch.assemble import assemble
-from tubewatch.io.rosbag import write_rosbag_ros2
-from tubewatch.mover import (
+from apps.mover import (
     MoverOptions,
     StreamError,
     main_mover,
@@ -30,7 +28,9 @@ from tubewatch.mover import (
     stream_run,
     stream_url,
 )
-from tubewatch.protocol import (
+from tubewatch.io.rosbag import write_rosbag_ros2
+from tubewatch.scan.assemble import assemble
+from tubewatch.scan.protocol import (
     EndOfRunFrame,
     ErrorCode,
     OdometryFrame,
@@ -45,7 +45,7 @@ from tubewatch.protocol import (
     encode_error,
     encode_resume,
 )
-from tubewatch.types import Odometry, ScanLine
+from tubewatch.scan.types import Odometry, ScanLine
 
 TOKEN = "mover-secret"
 
@@ -474,8 +474,8 @@ def test_main_mover_replays_a_bag_and_reports_bad_options(
 
 
 def test_a_simulated_run_streams_and_the_server_can_assemble_and_cut_it_on_arrival() -> None:
-    from tubewatch.assemble import StreamAssembler
-    from tubewatch.segmenter import Segmenter
+    from tubewatch.scan.assemble import StreamAssembler
+    from tubewatch.scan.segmenter import Segmenter
     from tubewatch.simulate import MoverParams, SceneParams, SensorParams, simulate_run
 
     argv = ["--token", TOKEN, "--tube", "tube-S", "--simulate", "--seed", "5"]

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from tests.core.sim_cases import box, corridor_pair, tube_pair
-from tubewatch.objects import Anomaly
-from tubewatch.pipeline import ComparisonResult, PipelineParams, compare
+from tubewatch.compare.objects import Anomaly
+from tubewatch.compare.pipeline import ComparisonResult, PipelineParams, compare
+from tubewatch.compare.tube import EnvelopeParams
 from tubewatch.simulate import Change
-from tubewatch.tube import EnvelopeParams
 
 
 def inside(a: Anomaly, truth_box: dict, grow: float = 0.05) -> bool:

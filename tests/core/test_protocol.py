@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tubewatch.protocol import (
+from tubewatch.scan.protocol import (
     DEFAULT_MAX_BEAMS,
     HEADER_SIZE,
     MAGIC,
@@ -40,7 +40,7 @@ from tubewatch.protocol import (
     encode_run_header,
     encode_scan_line,
 )
-from tubewatch.types import ScanLine
+from tubewatch.scan.types import ScanLine
 
 
 def header(**overrides: object) -> RunHeader:

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from tests.core.sim_cases import corridor_pair
+from tubewatch.compare.register import OUTDOOR_SCAN_PARAMS, RegistrationParams, register
 from tubewatch.io import read_point_cloud
-from tubewatch.register import OUTDOOR_SCAN_PARAMS, RegistrationParams, register
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 GENERIC = OUTDOOR_SCAN_PARAMS
 

@@ -14,7 +14,6 @@ from rosbags.rosbag2 import Writer
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
-from tubewatch.assemble import AssembleParams, MountParams, assemble
 from tubewatch.io.rosbag import (
     M_LASER_SENSOR,
     RosbagError,
@@ -22,7 +21,8 @@ from tubewatch.io.rosbag import (
     write_rosbag_ros1,
     write_rosbag_ros2,
 )
-from tubewatch.types import Odometry, ScanLine
+from tubewatch.scan.assemble import AssembleParams, MountParams, assemble
+from tubewatch.scan.types import Odometry, ScanLine
 
 T0 = 1.7e9  # Unix-like stamps: float64 keeps about 0.2 us at this size
 

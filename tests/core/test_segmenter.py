@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from tubewatch.assemble import AssembleParams, StreamAssembler, assemble
-from tubewatch.segmenter import Segment, Segmenter
-from tubewatch.types import Odometry, PointCloud, ScanLine
+from tubewatch.scan.assemble import AssembleParams, StreamAssembler, assemble
+from tubewatch.scan.segmenter import Segment, Segmenter
+from tubewatch.scan.types import Odometry, PointCloud, ScanLine
 
 BOUNDS = [(0.0, 10.0), (10.0, 20.0), (20.0, 30.0)]
 

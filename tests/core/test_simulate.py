@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tubewatch.assemble import assemble, assemble_with_stats
+from tubewatch.scan.assemble import assemble, assemble_with_stats
+from tubewatch.scan.types import PointCloud
 from tubewatch.simulate import (
     Change,
     MoverParams,
@@ -24,7 +25,6 @@ from tubewatch.simulate import (
     simulate_run,
     write_pair,
 )
-from tubewatch.types import PointCloud
 
 SIGMA = 0.010
 NO_ERRORS = MoverParams()

@@ -1,7 +1,7 @@
 """End to end over real HTTP: ``tubewatch serve`` (uvicorn + a Celery worker process), a tube and
 segment, two simulated scans uploaded by a mover, the comparison the upload queued, and the
 anomalies the simulator's truth says are there. On the embedded default and on PostgreSQL +
-Redis; then ``backend.demo.run_demo`` the way ``make demo`` calls it.
+Redis; then ``apps.demo_stack.run_demo`` the way ``make demo`` calls it.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from tests.backend.stack import (
     npz_arrays,
     wait_for_comparison,
 )
+from tubewatch.compare.pipeline import compare
 from tubewatch.io import read_point_cloud, write_point_cloud
-from tubewatch.pipeline import compare
 from tubewatch.simulate import (
     Change,
     Part,
@@ -170,7 +170,7 @@ def test_two_simulated_scans_over_http_give_the_expected_anomalies(
 def test_run_demo_drives_the_stack_like_make_demo(
     tmp_path: Path, pair_files: tuple[Path, Path, dict]
 ) -> None:
-    from backend.demo import run_demo
+    from apps.demo_stack import run_demo
 
     reference, comparison, truth = pair_files
     with make_stack("embedded", tmp_path / "unused", migrated=False) as stack:

@@ -113,7 +113,7 @@ def _wait_viewer(viewer: Process, timeout_s: float = 60.0) -> int:
 
 
 def _demo_pair(out: Path) -> tuple[Path, Path]:
-    from tubewatch.demo import demo_params
+    from apps.demo import demo_params
     from tubewatch.io import write_point_cloud
     from tubewatch.simulate import simulate_pair, write_pair
 
@@ -141,7 +141,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
             )
             processes.append(server)
             viewer = _start(
-                [sys.executable, "-m", "tubewatch.cli", "viewer", "--api", base]
+                [sys.executable, "-m", "apps.cli", "viewer", "--api", base]
                 + ["--port", str(viewer_port)],
                 env,
                 tmp / "viewer.log",

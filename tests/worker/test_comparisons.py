@@ -62,8 +62,8 @@ def _anomaly_rows(stack: Stack, comparison_id: int) -> list[tuple[int, int, str]
 
 def _core_anomalies(reference: bytes, comparison: bytes, tmp: Path) -> list[tuple[str, list]]:
     """What the core itself finds on the same files (the service must store exactly that)."""
+    from tubewatch.compare.pipeline import compare
     from tubewatch.io import read_point_cloud
-    from tubewatch.pipeline import compare
 
     (tmp / "r.pcd").write_bytes(reference)
     (tmp / "c.pcd").write_bytes(comparison)

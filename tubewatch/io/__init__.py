@@ -1,6 +1,6 @@
 """Point-cloud files: PCD, PLY, LAS/LAZ and NPZ (the only place in the core that touches files).
 
-Every reader returns a :class:`~tubewatch.types.PointCloud` with float32 points local to a
+Every reader returns a :class:`~tubewatch.scan.types.PointCloud` with float32 points local to a
 float64 origin chosen so float32 keeps millimetres, and every malformed input raises
 :class:`PointCloudFormatError` with a message naming the problem, before anything big is
 allocated. Writers go through a temporary file, so a failed write leaves an existing file as it was.
@@ -22,7 +22,7 @@ from tubewatch.io._common import (
     PointCloudFormatError,
 )
 from tubewatch.io.info import CloudInfo, describe_cloud, summarise
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 FORMATS: tuple[str, ...] = ("pcd", "ply", "las", "laz", "npz")
 

@@ -18,7 +18,7 @@ from typing import Any, BinaryIO
 import numpy as np
 from numpy.typing import NDArray
 
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 DEFAULT_MAX_POINTS = 50_000_000
 """A file claiming more points than this is refused before anything is allocated."""

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 
 @dataclass(frozen=True)

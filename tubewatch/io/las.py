@@ -30,7 +30,7 @@ from tubewatch.io._common import (
     check_rgb_field,
     localise,
 )
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 SCALE_M = 0.0001
 _INT32 = np.iinfo(np.int32)

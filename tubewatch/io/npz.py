@@ -25,7 +25,7 @@ from tubewatch.io._common import (
     check_point_count,
     localise,
 )
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 FIELD_PREFIX = "field_"
 _SCALARS = ("width", "height")

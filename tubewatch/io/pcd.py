@@ -36,7 +36,7 @@ from tubewatch.io._common import (
     read_exact,
     unpack_rgb,
 )
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 PcdData = Literal["ascii", "binary", "binary_compressed"]
 DATA_KINDS: tuple[str, ...] = ("ascii", "binary", "binary_compressed")

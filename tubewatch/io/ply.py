@@ -32,7 +32,7 @@ from tubewatch.io._common import (
     parse_origin_comment,
     read_exact,
 )
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 TYPES: dict[str, str] = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",

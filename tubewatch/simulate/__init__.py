@@ -3,7 +3,7 @@
 ``simulate_run`` ray-casts one run through a scene of boxes and polygonal cylinders and emits
 what a real mover would: ScanLine objects and Odometry (with encoder and mount errors), plus the
 truth. ``simulate_pair`` simulates a reference and a comparison run (scene changes applied),
-assembles both with :func:`tubewatch.assemble.assemble` and describes every change, the mover
+assembles both with :func:`tubewatch.scan.assemble.assemble` and describes every change, the mover
 errors and the true comparison -> reference mapping in a JSON-ready ``truth`` dict.
 """
 

@@ -20,8 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, Field
 
-from tubewatch.assemble import rpy_to_matrix
-from tubewatch.types import Odometry
+from tubewatch.scan.assemble import rpy_to_matrix
+from tubewatch.scan.types import Odometry
 
 
 class MoverParams(BaseModel, frozen=True):

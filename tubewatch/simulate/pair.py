@@ -2,7 +2,7 @@
 
 The reference run defines the frame (error-free by default); the comparison run has the scene's
 changes applied and, by default, the errors of a real mover (0.2 % encoder scale, 3 cm start
-offset, 0.3 degree mount yaw). Both clouds are built with :func:`tubewatch.assemble.assemble`
+offset, 0.3 degree mount yaw). Both clouds are built with :func:`tubewatch.scan.assemble.assemble`
 from the emitted scan lines and odometry, local to the same chainage origin.
 """
 
@@ -19,11 +19,11 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel
 
-from tubewatch.assemble import AssembleResult, assemble_with_stats
+from tubewatch.scan.assemble import AssembleResult, assemble_with_stats
+from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
 from tubewatch.simulate.mover import MoverParams
 from tubewatch.simulate.scenes import Change, Part, SceneParams
 from tubewatch.simulate.sensor import SensorParams, SimulatedRun, simulate_run
-from tubewatch.types import PointCloud, ProgressFn, no_progress
 
 TRUTH_FORMAT = "tubewatch-simulation-truth/1"
 

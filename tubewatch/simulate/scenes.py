@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, Field, model_validator
 
-from tubewatch.assemble import rpy_to_matrix
+from tubewatch.scan.assemble import rpy_to_matrix
 
 Vec3 = tuple[float, float, float]
 Category = Literal["structure", "fixture", "object"]

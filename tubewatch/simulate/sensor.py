@@ -22,10 +22,10 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, Field, model_validator
 
-from tubewatch.assemble import AssembleParams, MountParams
+from tubewatch.scan.assemble import AssembleParams, MountParams
+from tubewatch.scan.types import Odometry, PointCloud, ProgressFn, ScanLine, no_progress
 from tubewatch.simulate.mover import MoverParams, TrueTrajectory, make_odometry, make_trajectory
 from tubewatch.simulate.scenes import Change, Part, SceneParams, apply_changes, scene_parts
-from tubewatch.types import Odometry, PointCloud, ProgressFn, ScanLine, no_progress
 
 DEFAULT_MOUNT = MountParams(translation_m=(0.0, 0.0, 1.5), rpy_deg=(180.0, 0.0, 0.0))
 

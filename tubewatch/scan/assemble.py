@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, Field, field_validator, model_validator
 
-from tubewatch.types import Odometry, PointCloud, ProgressFn, ScanLine, no_progress
+from tubewatch.scan.types import Odometry, PointCloud, ProgressFn, ScanLine, no_progress
 
 logger = logging.getLogger(__name__)
 

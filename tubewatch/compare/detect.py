@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 from scipy.spatial import cKDTree
 
-from tubewatch.voxel import VoxelMap, build_voxel_map, fit_planes, pack_keys, voxel_coords
+from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes, pack_keys, voxel_coords
 
 
 class DetectionParams(BaseModel):

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from tubewatch.pipeline import ComparisonResult
+from tubewatch.compare.pipeline import ComparisonResult
 
 BLUE = "#1f4fff"
 GREEN = "#19b34a"

@@ -27,8 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from tubewatch.assemble import AssembleParams, MountParams
-from tubewatch.types import ScanLine
+from tubewatch.scan.assemble import AssembleParams, MountParams
+from tubewatch.scan.types import ScanLine
 
 MAGIC = b"TWSP"
 VERSION = 1

@@ -14,17 +14,23 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 
-from tubewatch.detect import ChangeResult, DetectionParams, detect_changes
-from tubewatch.objects import Anomaly, ObjectParams, build_anomalies, group_points
-from tubewatch.register import (
+from tubewatch.compare.detect import ChangeResult, DetectionParams, detect_changes
+from tubewatch.compare.objects import Anomaly, ObjectParams, build_anomalies, group_points
+from tubewatch.compare.register import (
     RegistrationParams,
     RegistrationResult,
     estimate_line_spacing,
     register,
 )
-from tubewatch.tube import TubeParams, TubeProfile, analyse_tube, envelope_intrusions, min_clearance
-from tubewatch.types import PointCloud, ProgressFn, no_progress
-from tubewatch.voxel import build_voxel_map
+from tubewatch.compare.tube import (
+    TubeParams,
+    TubeProfile,
+    analyse_tube,
+    envelope_intrusions,
+    min_clearance,
+)
+from tubewatch.compare.voxel import build_voxel_map
+from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
 
 
 class PipelineParams(BaseModel):
@@ -230,7 +236,7 @@ def _envelope_intrusions(
     chainage_origin_m: float,
 ) -> tuple[list[Anomaly], NDArray[np.int32]]:
     """Points in the envelope not already part of an anomaly become critical intrusions."""
-    from tubewatch.objects import Grouping, _severity
+    from tubewatch.compare.objects import Grouping, _severity
 
     free = env_mask & (cmp_labels < 0)
     groups: Grouping = group_points(

@@ -97,7 +97,7 @@ def params_from_args(args: argparse.Namespace) -> SimulationParams:
 
 
 def run_simulate_command(args: argparse.Namespace) -> int:
-    from tubewatch.cli import progress_bar
+    from apps.cli import progress_bar
     from tubewatch.io import write_point_cloud
     from tubewatch.simulate import write_pair
 

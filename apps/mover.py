@@ -30,7 +30,7 @@ from urllib.parse import urlsplit, urlunsplit
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from tubewatch.protocol import (
+from tubewatch.scan.protocol import (
     DEFAULT_MAX_BEAMS,
     AckFrame,
     ErrorCode,
@@ -45,7 +45,7 @@ from tubewatch.protocol import (
     encode_run_header,
     encode_scan_line,
 )
-from tubewatch.types import Odometry, ProgressFn, ScanLine, no_progress
+from tubewatch.scan.types import Odometry, ProgressFn, ScanLine, no_progress
 
 if TYPE_CHECKING:  # imported where used: replaying a bag needs no simulator, and back
     from tubewatch.io.rosbag import RosbagRun

@@ -42,7 +42,7 @@ def _wait_healthy(base: str, process: subprocess.Popen[bytes], log: Path, timeou
 
 
 def _simulated_pair(out: Path) -> tuple[Path, Path]:
-    from tubewatch.demo import demo_params
+    from apps.demo import demo_params
     from tubewatch.io import write_point_cloud
     from tubewatch.simulate import simulate_pair, write_pair
 
@@ -123,7 +123,7 @@ def run_demo(
         viewer_log = data_dir / "viewer.log"
         with viewer_log.open("ab") as out:
             viewer = subprocess.Popen(
-                [sys.executable, "-m", "tubewatch.cli", "viewer", "--api", base],
+                [sys.executable, "-m", "apps.cli", "viewer", "--api", base],
                 env=env,
                 stdout=out,
                 stderr=subprocess.STDOUT,

@@ -24,8 +24,15 @@ from pydantic import BaseModel, ConfigDict
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
-from tubewatch.types import PointCloud, ProgressFn, no_progress
-from tubewatch.voxel import Planes, VoxelMap, build_voxel_map, fit_planes, pack_keys, voxel_coords
+from tubewatch.compare.voxel import (
+    Planes,
+    VoxelMap,
+    build_voxel_map,
+    fit_planes,
+    pack_keys,
+    voxel_coords,
+)
+from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
 
 PARAM_NAMES = ("rx", "ry", "rz", "x", "y", "z", "scale_x")
 _WORKERS = 2  # the KD-tree queries' threads: this machine class has two cores

@@ -34,10 +34,10 @@ def demo_params(seed: int = 7) -> SimulationParams:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from tubewatch.cli import format_summary, progress_bar
+    from apps.cli import format_summary, progress_bar
+    from apps.report import render_comparison_png
+    from tubewatch.compare.pipeline import PipelineParams, compare
     from tubewatch.io import write_point_cloud
-    from tubewatch.pipeline import PipelineParams, compare
-    from tubewatch.report import render_comparison_png
     from tubewatch.simulate import simulate_pair, write_pair
 
     out = Path(args.out)
@@ -56,7 +56,7 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.core_only:
         return 0
     try:
-        from backend.demo import run_demo as run_stack_demo
+        from apps.demo_stack import run_demo as run_stack_demo
     except ImportError as exc:  # the service is not installed in this environment
         print(f"service demo unavailable: {exc}")
         return 1

@@ -1,7 +1,7 @@
 """The ``tubewatch`` command line.
 
 Core commands (simulate, info, compare, demo) run here; service commands (serve, token, worker,
-migrate) are handed to ``backend.cli`` and the mover client to ``tubewatch.mover``, imported only
+migrate) are handed to ``backend.cli`` and the mover client to ``apps.mover``, imported only
 when used so the core commands start fast.
 """
 
@@ -55,8 +55,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _pipeline_params(args: argparse.Namespace):  # noqa: ANN202
-    from tubewatch.pipeline import PipelineParams
-    from tubewatch.tube import EnvelopeParams
+    from tubewatch.compare.pipeline import PipelineParams
+    from tubewatch.compare.tube import EnvelopeParams
 
     params = PipelineParams().with_threshold(args.threshold)
     det = params.detection
@@ -72,8 +72,8 @@ def _pipeline_params(args: argparse.Namespace):  # noqa: ANN202
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
+    from tubewatch.compare.pipeline import compare
     from tubewatch.io import PointCloudFormatError, read_point_cloud
-    from tubewatch.pipeline import compare
 
     try:
         reference = read_point_cloud(Path(args.reference))
@@ -87,7 +87,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(result.to_json_dict(), indent=1))
     if args.png:
-        from tubewatch.report import render_comparison_png
+        from apps.report import render_comparison_png
 
         render_comparison_png(result, Path(args.png))
     if not args.json or args.verbose:
@@ -124,13 +124,13 @@ def format_summary(result) -> str:  # noqa: ANN001
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from tubewatch.simulate_cli import run_simulate_command
+    from apps.simulate_cli import run_simulate_command
 
     return run_simulate_command(args)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from tubewatch.demo import run_demo
+    from apps.demo import run_demo
 
     return run_demo(args)
 
@@ -168,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verbose", action="store_true", help="print the summary with --json too")
     p.set_defaults(func=_cmd_compare)
 
-    from tubewatch.simulate_cli import add_simulate_arguments
+    from apps.simulate_cli import add_simulate_arguments
 
     p = sub.add_parser("simulate", help="simulate a reference and a comparison run")
     add_simulate_arguments(p)
@@ -195,7 +195,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return int(backend_main(args_list) or 0)
     if args_list and args_list[0] == "mover":
-        from tubewatch.mover import main_mover
+        from apps.mover import main_mover
 
         return int(main_mover(args_list[1:]) or 0)
     if args_list and args_list[0] == "viewer":

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from tubewatch.types import PointCloud
+from tubewatch.scan.types import PointCloud
 
 
 @dataclass(frozen=True, eq=False)
