@@ -30,6 +30,7 @@ from tubewatch.compare.tube import (
     min_clearance,
 )
 from tubewatch.compare.voxel import build_voxel_map
+from tubewatch.scan.geometry import ScannerGeometry
 from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
 
 
@@ -94,13 +95,16 @@ def compare(
     comparison: PointCloud,
     params: PipelineParams = PipelineParams(),
     *,
+    reference_geometry: ScannerGeometry | None = None,
+    comparison_geometry: ScannerGeometry | None = None,
     T_init: NDArray[np.float64] | None = None,
     on_progress: ProgressFn = no_progress,
 ) -> ComparisonResult:
     """Compare a comparison scan with its segment's reference.
 
     Both clouds are local to their origins (chainages); the reference's frame is the frame of the
-    result. ``T_init`` overrides the encoder's prior (4, 4).
+    result. Each scan's scanner geometry is the one given, else its cloud's viewpoint, else
+    estimated from its points. ``T_init`` overrides the encoder's prior (4, 4).
     """
     timings: dict[str, float] = {}
     t_start = time.perf_counter()

@@ -87,6 +87,8 @@ class PcdHeader:
     data_offset: int
     version: str | None = None
     origin: NDArray[np.float64] | None = None
+    viewpoint: NDArray[np.float64] | None = None
+    """(7,) tx ty tz qw qx qy qz as written (absolute translation); None without the line."""
 
     @property
     def point_size(self) -> int:
@@ -206,6 +208,7 @@ def parse_header(head: bytes, max_points: int) -> PcdHeader:
         raise PointCloudFormatError(
             f"PCD header: WIDTH {width} x HEIGHT {height} = {width * height} != POINTS {points}"
         )
+    viewpoint = None
     if "VIEWPOINT" in seen:
         vp = seen["VIEWPOINT"]
         try:
@@ -216,7 +219,10 @@ def parse_header(head: bytes, max_points: int) -> PcdHeader:
             raise PointCloudFormatError(
                 f"PCD header: VIEWPOINT must be 7 finite numbers, got {' '.join(vp)!r}"
             )
-    header = PcdHeader(fields, width, height, points, seen["DATA"][0], data_offset, version, origin)
+        viewpoint = np.array([float(v) for v in vp])
+    header = PcdHeader(
+        fields, width, height, points, seen["DATA"][0], data_offset, version, origin, viewpoint
+    )
     if header.point_size > MAX_POINT_SIZE:
         raise PointCloudFormatError(
             f"PCD header: {header.point_size} bytes per point exceed {MAX_POINT_SIZE}"
@@ -409,7 +415,19 @@ def _assemble(header: PcdHeader, columns: list[NDArray[Any]]) -> LoadedCloud:
                 put("alpha", (values.view(np.uint32) >> 24).astype(np.uint8))
         else:
             put(fld.name, values)
-    cloud = PointCloud(frame.points, fields, frame.origin, width=header.width, height=header.height)
+    viewpoint = None
+    if header.viewpoint is not None:
+        # The file's frame is absolute; the cloud's is local to its origin.
+        viewpoint = header.viewpoint.copy()
+        viewpoint[:3] -= frame.origin
+    cloud = PointCloud(
+        frame.points,
+        fields,
+        frame.origin,
+        width=header.width,
+        height=header.height,
+        viewpoint=viewpoint,
+    )
     return LoadedCloud(cloud, [f.name for f in named], "pcd")
 
 
@@ -481,11 +499,19 @@ def _header_text(cloud: PointCloud, columns: list[_OutColumn], data: str) -> byt
         "COUNT " + " ".join(str(c.field.count) for c in columns),
         f"WIDTH {width}",
         f"HEIGHT {height}",
-        "VIEWPOINT 0 0 0 1 0 0 0",
+        "VIEWPOINT " + _viewpoint_text(cloud),
         f"POINTS {n}",
         f"DATA {data}",
     ]
     return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def _viewpoint_text(cloud: PointCloud) -> str:
+    if cloud.viewpoint is None:
+        return "0 0 0 1 0 0 0"
+    vp = cloud.viewpoint.copy()
+    vp[:3] += cloud.origin
+    return " ".join(f"{v:.17g}" for v in vp)
 
 
 def _ascii_body(columns: list[_OutColumn], n: int) -> bytes:

@@ -370,8 +370,35 @@ def _place(
     }
     if beams.intensity is not None:
         fields["intensity"] = beams.intensity[keep]
-    cloud = PointCloud(points, fields, np.array([origin_m, 0.0, 0.0]))
+    cloud = PointCloud(points, fields, np.array([origin_m, 0.0, 0.0]), viewpoint=mount_viewpoint(T))
     return AssembleResult(cloud, stats)
+
+
+def mount_viewpoint(T_body_sensor: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(7,) the PCD VIEWPOINT of a scan assembled through this mount: the sensor's place in the
+    cross-section (x 0: it moves along the tube) and its orientation (qw qx qy qz), for a level
+    mover. It records the scanner's axis in the files the core writes."""
+    T = np.asarray(T_body_sensor, dtype=np.float64)
+    return np.array([0.0, T[1, 3], T[2, 3], *_quaternion_wxyz(T[:3, :3])])
+
+
+def _quaternion_wxyz(R: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Unit quaternion (w, x, y, z) of a rotation matrix (3, 3) (Shepperd's method)."""
+    tr = float(np.trace(R))
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-12))
+        q = [0.0, 0.0, 0.0, 0.0]
+        q[0] = (R[k, j] - R[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + k] = (R[k, i] + R[i, k]) / s
+    out = np.asarray(q, dtype=np.float64)
+    return out / np.linalg.norm(out) * (1.0 if out[0] >= 0 else -1.0)
 
 
 def _place_chunk(

@@ -31,6 +31,8 @@ class PointCloud:
     origin: shape (3,), float64, metres; where the local frame's zero lies.
     width, height: organised clouds have height > 1 and width * height == N, with NaN
         for missing returns; unorganised clouds have height 1.
+    viewpoint: (7,) float64 or None: the sensor pose as a PCD VIEWPOINT (tx ty tz qw qx qy qz),
+        translation in the local frame; None when the source had none.
     """
 
     points: NDArray[np.float32]
@@ -38,6 +40,7 @@ class PointCloud:
     origin: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
     width: int = 0
     height: int = 1
+    viewpoint: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points)
@@ -52,6 +55,11 @@ class PointCloud:
                 raise ValueError(f"field {name!r} has {len(values)} values for {len(pts)} points")
         if self.width == 0:
             object.__setattr__(self, "width", len(pts) // max(self.height, 1))
+        if self.viewpoint is not None:
+            vp = np.asarray(self.viewpoint, dtype=np.float64)
+            if vp.shape != (7,) or not np.all(np.isfinite(vp)):
+                raise ValueError(f"viewpoint must be 7 finite numbers, got {vp.tolist()}")
+            object.__setattr__(self, "viewpoint", vp)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -65,7 +73,9 @@ class PointCloud:
         """A new unorganised cloud of the selected points, fields carried along."""
         pts = self.points[mask_or_index]
         fields = {k: v[mask_or_index] for k, v in self.fields.items()}
-        return PointCloud(pts, fields, self.origin.copy(), width=len(pts), height=1)
+        return PointCloud(
+            pts, fields, self.origin.copy(), width=len(pts), height=1, viewpoint=self.viewpoint
+        )
 
     def finite(self) -> PointCloud:
         """The cloud without NaN / inf points (organisation is lost); itself if all are finite."""
