@@ -60,8 +60,6 @@ def _pipeline_params(args: argparse.Namespace):  # noqa: ANN202
 
     params = PipelineParams().with_threshold(args.threshold)
     det = params.detection
-    if args.sensor_axis is not None:
-        det = det.model_copy(update={"sensor_axis_yz_m": tuple(args.sensor_axis)})
     tube = params.tube
     if args.envelope is not None:
         cy, cz, r = args.envelope
@@ -71,7 +69,44 @@ def _pipeline_params(args: argparse.Namespace):  # noqa: ANN202
     return params.model_copy(update={"detection": det, "tube": tube})
 
 
+def _mover_geometry(path: str):  # noqa: ANN202
+    """The scanner geometry in a mover file: ``{"sensor": {...}}`` or the sensor object."""
+    from pydantic import ValidationError
+
+    from tubewatch.scan.geometry import ScannerGeometry, SensorSpec
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"mover file {path}: {exc}") from None
+    if isinstance(data, dict) and "sensor" in data:
+        data = data["sensor"]
+    try:
+        return ScannerGeometry.from_spec(SensorSpec.model_validate(data))
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or 'sensor'}: {e['msg']}" for e in exc.errors()
+        )
+        raise ValueError(f"mover file {path}: {problems}") from None
+
+
+def _geometries(args: argparse.Namespace) -> tuple:
+    """(reference, comparison) ScannerGeometry from the command line; None: not stated."""
+    from tubewatch.scan.geometry import ScannerGeometry, SensorSpec
+
+    both = None
+    if args.sensor_axis is not None:
+        both = ScannerGeometry.from_spec(SensorSpec(axis_yz_m=tuple(args.sensor_axis)))
+    if args.mover:
+        both = _mover_geometry(args.mover)
+    ref = _mover_geometry(args.reference_mover) if args.reference_mover else both
+    cmp = _mover_geometry(args.comparison_mover) if args.comparison_mover else both
+    return ref, cmp
+
+
 def _cmd_compare(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from tubewatch.compare.pipeline import compare
     from tubewatch.io import PointCloudFormatError, read_point_cloud
 
@@ -81,9 +116,21 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     except (PointCloudFormatError, OSError) as exc:
         print(f"tubewatch compare: {exc}", file=sys.stderr)
         return 2
+    try:
+        ref_geom, cmp_geom = _geometries(args)
+    except (ValueError, ValidationError) as exc:
+        print(f"tubewatch compare: {exc}", file=sys.stderr)
+        return 2
     params = _pipeline_params(args)
     with progress_bar("compare", not args.quiet) as on_progress:
-        result = compare(reference, comparison, params, on_progress=on_progress)
+        result = compare(
+            reference,
+            comparison,
+            params,
+            reference_geometry=ref_geom,
+            comparison_geometry=cmp_geom,
+            on_progress=on_progress,
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(result.to_json_dict(), indent=1))
     if args.png:
@@ -155,8 +202,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         nargs=2,
         metavar=("Y", "Z"),
-        help="scanner axis in the cross-section, metres",
+        help="scanner axis (y, z) in the cross-section, metres, for both scans",
     )
+    p.add_argument(
+        "--mover",
+        metavar="FILE.json",
+        help='the scanner of both scans: {"sensor": {"axis_yz_m": [y, z], ...}}',
+    )
+    p.add_argument("--reference-mover", metavar="FILE.json", help="the reference's scanner")
+    p.add_argument("--comparison-mover", metavar="FILE.json", help="the comparison's scanner")
     p.add_argument(
         "--envelope",
         type=float,

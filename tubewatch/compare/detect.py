@@ -46,9 +46,6 @@ class DetectionParams(BaseModel):
     """Voxels of the plane map used for the point-to-plane deviation."""
     support_radius_m: float = 0.30
     """Deviations are measured to planes within this distance; farther points get NaN."""
-    sensor_axis_yz_m: tuple[float, float] = (0.0, 1.5)
-    """Where the scanner's rotation axis lies in the cross-section (y, z) of the segment frame
-    (the simulator's default mount: on the mover's centreline, 1.5 m above the floor)."""
     range_bin_x_m: float = 0.01
     range_bin_angle_deg: float = 0.25
     x_tolerance_m: float = 0.003
@@ -299,7 +296,8 @@ def detect_changes(
     comparison_points: NDArray[np.floating],
     params: DetectionParams = DetectionParams(),
     *,
-    comparison_axis_yz: tuple[float, float] | None = None,
+    reference_axis_yz: tuple[float, float],
+    comparison_axis_yz: tuple[float, float],
     registration_error_m: float = 0.0,
     reference_planes: VoxelMap | None = None,
 ) -> ChangeResult:
@@ -307,16 +305,14 @@ def detect_changes(
 
     reference_points: (N, 3) metres, reference-local frame.
     comparison_points: (M, 3) metres, already aligned into the reference-local frame.
-    comparison_axis_yz: the comparison scanner's axis in the reference frame (defaults to the
-        reference's, ``params.sensor_axis_yz_m``).
+    reference_axis_yz, comparison_axis_yz: each scanner's axis (y, z) in the reference frame.
     registration_error_m: the alignment's error on stable structure (enters the LoD).
     reference_planes: the reference's voxel map at ``plane_voxel_m`` with covariances, if the
         caller has it (the pipeline shares it with registration).
     """
     ref = np.asarray(reference_points, dtype=np.float64)
     cmp = np.asarray(comparison_points, dtype=np.float64)
-    axis_ref = params.sensor_axis_yz_m
-    axis_cmp = comparison_axis_yz or axis_ref
+    axis_ref, axis_cmp = reference_axis_yz, comparison_axis_yz
     x0 = float(min(ref[:, 0].min(), cmp[:, 0].min())) - 0.05
     x1 = float(max(ref[:, 0].max(), cmp[:, 0].max())) + 0.05
     planes_ref = reference_planes or build_voxel_map(

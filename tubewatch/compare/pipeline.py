@@ -19,7 +19,6 @@ from tubewatch.compare.objects import Anomaly, ObjectParams, build_anomalies, gr
 from tubewatch.compare.register import (
     RegistrationParams,
     RegistrationResult,
-    estimate_line_spacing,
     register,
 )
 from tubewatch.compare.tube import (
@@ -30,7 +29,9 @@ from tubewatch.compare.tube import (
     min_clearance,
 )
 from tubewatch.compare.voxel import build_voxel_map
+from tubewatch.scan.axis_estimate import estimate_geometry
 from tubewatch.scan.geometry import ScannerGeometry
+from tubewatch.scan.lines import estimate_line_spacing
 from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
 
 
@@ -75,6 +76,9 @@ class ComparisonResult:
     changes: ChangeResult
     unconfirmed_changes: int = 0
     """Changes seen on one scan line only where lines are sparse: not raised (see objects)."""
+    reference_geometry: ScannerGeometry | None = None
+    comparison_geometry: ScannerGeometry | None = None
+    """Each scan's scanner geometry as used (the comparison's in its own frame)."""
 
     def to_json_dict(self) -> dict:
         """The ``tubewatch compare --json`` contract."""
@@ -87,7 +91,15 @@ class ComparisonResult:
             "reference_origin": [float(v) for v in self.reference_origin],
             "noise_sigma_m": self.changes.noise_sigma_m,
             "unconfirmed_changes": self.unconfirmed_changes,
+            "geometry": {
+                "reference": _geometry_json(self.reference_geometry),
+                "comparison": _geometry_json(self.comparison_geometry),
+            },
         }
+
+
+def _geometry_json(geometry: ScannerGeometry | None) -> dict | None:
+    return None if geometry is None else geometry.model_dump(mode="json")
 
 
 def compare(
@@ -111,7 +123,14 @@ def compare(
     ref_cloud = reference.finite()
     cmp_cloud = comparison.finite()
     ref = ref_cloud.points
-    on_progress(0.0, "register")
+    on_progress(0.0, "geometry")
+
+    # 0. Each scanner's axis: as given, else the file's viewpoint, else estimated.
+    t = time.perf_counter()
+    ref_geom = _geometry_of(reference_geometry, ref_cloud)
+    cmp_geom = _geometry_of(comparison_geometry, cmp_cloud)
+    timings["geometry"] = time.perf_counter() - t
+    on_progress(0.02, "register")
 
     # 1. Align the comparison to the reference: encoder prior, robust ICP, fixtures along x.
     t = time.perf_counter()
@@ -141,8 +160,17 @@ def compare(
     else:
         x_tol = max(det.x_tolerance_m, det.x_tolerance_unfixed_m)
     det = det.model_copy(update={"x_tolerance_m": x_tol})
+    # The comparison's axis seen in the reference frame (registration moved its points).
+    x_mid = float(np.median(cmp_cloud.points[:, 0]))
+    cmp_geom_in_ref = cmp_geom.mapped(reg.T_reference_comparison, x_mid)
     changes = detect_changes(
-        ref, cmp_aligned, det, registration_error_m=_reg_error(reg), reference_planes=ref_map
+        ref,
+        cmp_aligned,
+        det,
+        reference_axis_yz=ref_geom.axis_yz_m,
+        comparison_axis_yz=cmp_geom_in_ref.axis_yz_m,
+        registration_error_m=_reg_error(reg),
+        reference_planes=ref_map,
     )
     timings["detect"] = time.perf_counter() - t
 
@@ -217,7 +245,17 @@ def compare(
         reference_labels=ref_labels,
         changes=changes,
         unconfirmed_changes=objects.unconfirmed,
+        reference_geometry=ref_geom,
+        comparison_geometry=cmp_geom,
     )
+
+
+def _geometry_of(given: ScannerGeometry | None, cloud: PointCloud) -> ScannerGeometry:
+    """The scanner geometry of a scan: given, else its viewpoint, else estimated from it."""
+    if given is not None:
+        return given
+    from_file = ScannerGeometry.from_viewpoint(cloud.viewpoint)
+    return from_file if from_file is not None else estimate_geometry(cloud)
 
 
 def _reg_error(reg: RegistrationResult) -> float:
