@@ -23,6 +23,7 @@ missing or moved out.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,9 @@ from pydantic import BaseModel, ConfigDict
 from scipy.spatial import cKDTree
 
 from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes, pack_keys, voxel_coords
+
+XBound = Callable[[NDArray[np.float64]], NDArray[np.float64]]
+"""How far registration's x may be off (metres) at points (K, 3) of the reference frame."""
 
 
 class DetectionParams(BaseModel):
@@ -49,9 +53,8 @@ class DetectionParams(BaseModel):
     range_bin_x_m: float = 0.01
     range_bin_angle_deg: float = 0.25
     x_tolerance_m: float = 0.003
-    """Along-track alignment tolerance: a change must survive this shift of the query."""
-    x_tolerance_unfixed_m: float = 0.05
-    """The tolerance when registration could not fix x (the encoder's error, centimetres)."""
+    """Least along-track tolerance: a change must survive shifts of the query up to this, or
+    up to registration's x bound there where that is larger."""
     x_margin_m: float = 0.003
     """The other scan's lines closer than this to the query along x are passed over."""
     max_line_gap_m: float = 0.10
@@ -63,6 +66,9 @@ class DetectionParams(BaseModel):
     min_voxel_points: int = 3
     lod_z: float = 1.96
     """z-score of the level of detection (1.96: 95 %)."""
+    roughness_k: float = 2.0
+    """The tolerance grows by this many times the local spread that is not sensor noise (a
+    depth edge, mixed pixels, a rough fixture): M3C2's local roughness, not averaged down."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -254,6 +260,7 @@ def _deviation_to_planes(
 
 def detect_direction(
     points_a: NDArray[np.float64],
+    vmap_a_planes: VoxelMap,
     vmap_b_planes: VoxelMap,
     image_b: RangeImage,
     axis_b_yz: tuple[float, float],
@@ -261,8 +268,11 @@ def detect_direction(
     sigma_b: float,
     registration_error_m: float,
     params: DetectionParams,
+    x_bound: XBound | None = None,
 ) -> DirectionResult:
-    """Test the points of scan A (N, 3, reference frame) against scan B."""
+    """Test the points of scan A (N, 3, reference frame) against scan B.
+
+    x_bound: how far registration's x may be off (m) at points (K, 3); None: not known."""
     vox_a = build_voxel_map(points_a, params.voxel_size_m, with_covariance=False)
     centroids = vox_a.means
     n_a = vox_a.counts.astype(np.float64)
@@ -270,18 +280,28 @@ def detect_direction(
     n_b = max(params.min_ray_returns, 1)
     lod = params.lod_z * (np.sqrt(sigma_a**2 / n_a + sigma_b**2 / n_b) + registration_error_m)
     tol = np.maximum(params.threshold_m, lod)
+    if params.roughness_k > 0:
+        planes_a = fit_planes(vmap_a_planes, min_points=4)
+        vox = vmap_a_planes.lookup(pack_keys(voxel_coords(centroids, vmap_a_planes.size_m)))
+        local = np.where(vox >= 0, planes_a.sigma_m[np.maximum(vox, 0)], sigma_a)
+        tol = tol + params.roughness_k * np.sqrt(np.maximum(local**2 - sigma_a**2, 0.0))
     changed_v, visible_v = _free_space_test(centroids, tol, image_b, axis_b_yz, params)
     changed_v &= vox_a.counts >= params.min_voxel_points
     # Along the axis the alignment is known to a few millimetres only (fixtures' ends are
-    # sampled by discrete lines). A change must persist when the query slides by that much
-    # either way, or it is the sliver an edge leaves under a small misalignment.
-    for shift in (params.x_tolerance_m, -params.x_tolerance_m):
-        cand = np.flatnonzero(changed_v)
-        if len(cand) == 0 or shift == 0.0:
+    # sampled by discrete lines). A change must persist when the query slides anywhere within
+    # that uncertainty, or it is the sliver an edge leaves under a small misalignment.
+    cand = np.flatnonzero(changed_v)
+    x_tol = np.full(len(cand), params.x_tolerance_m)
+    if x_bound is not None and len(cand):
+        x_tol = np.maximum(x_tol, np.nan_to_num(x_bound(centroids[cand]), nan=0.0))
+    for frac in (1.0, -1.0, 0.5, -0.5):
+        if len(cand) == 0:
             break
-        moved = centroids[cand] + np.array([shift, 0.0, 0.0])
+        moved = centroids[cand].copy()
+        moved[:, 0] += frac * x_tol
         still, _ = _free_space_test(moved, tol[cand], image_b, axis_b_yz, params)
         changed_v[cand[~still]] = False
+        cand, x_tol = cand[still], x_tol[still]
     deviation = _deviation_to_planes(points_a, vox_a, vmap_b_planes, params)
     return DirectionResult(
         deviation_m=deviation,
@@ -300,6 +320,7 @@ def detect_changes(
     comparison_axis_yz: tuple[float, float],
     registration_error_m: float = 0.0,
     reference_planes: VoxelMap | None = None,
+    x_bound: XBound | None = None,
 ) -> ChangeResult:
     """Both-way change detection.
 
@@ -309,6 +330,7 @@ def detect_changes(
     registration_error_m: the alignment's error on stable structure (enters the LoD).
     reference_planes: the reference's voxel map at ``plane_voxel_m`` with covariances, if the
         caller has it (the pipeline shares it with registration).
+    x_bound: how far registration's x may be off at points of the reference frame (m).
     """
     ref = np.asarray(reference_points, dtype=np.float64)
     cmp = np.asarray(comparison_points, dtype=np.float64)
@@ -324,10 +346,26 @@ def detect_changes(
     image_ref = build_range_image(ref, axis_ref, params, x0, x1)
     image_cmp = build_range_image(cmp, axis_cmp, params, x0, x1)
     appeared = detect_direction(
-        cmp, planes_ref, image_ref, axis_ref, sigma_cmp, sigma_ref, registration_error_m, params
+        cmp,
+        planes_cmp,
+        planes_ref,
+        image_ref,
+        axis_ref,
+        sigma_cmp,
+        sigma_ref,
+        registration_error_m,
+        params,
     )
     missing = detect_direction(
-        ref, planes_cmp, image_cmp, axis_cmp, sigma_ref, sigma_cmp, registration_error_m, params
+        ref,
+        planes_ref,
+        planes_cmp,
+        image_cmp,
+        axis_cmp,
+        sigma_ref,
+        sigma_cmp,
+        registration_error_m,
+        params,
     )
     return ChangeResult(
         comparison=appeared,

@@ -153,13 +153,6 @@ def compare(
     on_progress(0.45, "detect")
     t = time.perf_counter()
     det = params.detection
-    # The x tolerance grows with what registration left uncertain along the axis; where the
-    # fixtures could not fix x at all, with the encoder's error.
-    if np.isfinite(reg.along_track_sigma_m):
-        x_tol = max(det.x_tolerance_m, 2.5 * reg.along_track_sigma_m)
-    else:
-        x_tol = max(det.x_tolerance_m, det.x_tolerance_unfixed_m)
-    det = det.model_copy(update={"x_tolerance_m": x_tol})
     # The comparison's axis seen in the reference frame (registration moved its points).
     x_mid = float(np.median(cmp_cloud.points[:, 0]))
     cmp_geom_in_ref = cmp_geom.mapped(reg.T_reference_comparison, x_mid)
@@ -171,6 +164,8 @@ def compare(
         comparison_axis_yz=cmp_geom_in_ref.axis_yz_m,
         registration_error_m=_reg_error(reg),
         reference_planes=ref_map,
+        # The x tolerance follows what registration left uncertain along the axis there.
+        x_bound=reg.x_bound_at,
     )
     timings["detect"] = time.perf_counter() - t
 

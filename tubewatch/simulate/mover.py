@@ -7,8 +7,9 @@ runs along x at ``speed_mps``, optionally with a sinusoidal speed ripple; it is 
 Reported chainage (wheel encoder), for a run starting at scene x = start_m:
     reported = scene.chainage_m + start_m + start_offset_m + (1 + encoder_scale_error) * travelled
 which is the usual ``(1 + scale) * true + offset`` for a run that starts at chainage 0.
-A mount yaw error turns the real scan plane about the vertical through the sensor; assembly
-knows only the nominal mount, so the comparison cloud is sheared by it.
+Mount errors turn the real scan plane about the body's axes through the sensor (yaw about the
+vertical, pitch about y, roll about x); assembly knows only the nominal mount, so the cloud is
+sheared by them (x shifted in proportion to y by yaw, to z by pitch).
 """
 
 from __future__ import annotations
@@ -42,6 +43,10 @@ class MoverParams(BaseModel, frozen=True):
     """Error of the reported start chainage."""
     mount_yaw_error_deg: float = Field(0.0, ge=-10.0, le=10.0)
     """Real mount = nominal mount turned about the body's vertical through the sensor."""
+    mount_pitch_error_deg: float = Field(0.0, ge=-10.0, le=10.0)
+    """... and about the body's y (across) through the sensor: the scan plane leans fore/aft."""
+    mount_roll_error_deg: float = Field(0.0, ge=-10.0, le=10.0)
+    """... and about the body's x (along the tube): the scan turns within its plane."""
     speed_ripple_fraction: float = Field(0.0, ge=0.0, lt=1.0)
     speed_ripple_period_s: float = Field(2.0, gt=0.0)
     attitude_wobble_deg: float = Field(0.0, ge=0.0, le=10.0)
@@ -145,13 +150,18 @@ def make_trajectory(
     T_body_sensor_nominal: NDArray[np.float64],
     rng: np.random.Generator,
 ) -> TrueTrajectory:
-    """The true trajectory of a run; the true mount adds the mover's yaw error."""
+    """The true trajectory of a run; the true mount adds the mover's mount errors (roll, pitch,
+    yaw about the body's axes through the sensor)."""
     end = scene_length_m if mover.end_m is None else mover.end_m
     if end == mover.start_m:
         raise ValueError(f"mover start_m and end_m are both {end}: the run has no length")
     T_true = T_body_sensor_nominal.copy()
-    yaw = rpy_to_matrix(0.0, 0.0, math.radians(mover.mount_yaw_error_deg))
-    T_true[:3, :3] = yaw @ T_body_sensor_nominal[:3, :3]
+    error = rpy_to_matrix(
+        math.radians(mover.mount_roll_error_deg),
+        math.radians(mover.mount_pitch_error_deg),
+        math.radians(mover.mount_yaw_error_deg),
+    )
+    T_true[:3, :3] = error @ T_body_sensor_nominal[:3, :3]
     phases = rng.uniform(0.0, 2 * math.pi, size=2)
     return TrueTrajectory(
         mover=mover,

@@ -215,6 +215,8 @@ def _truth(
             "encoder_scale_error": run.mover.encoder_scale_error,
             "start_offset_m": run.mover.start_offset_m,
             "mount_yaw_error_deg": run.mover.mount_yaw_error_deg,
+            "mount_pitch_error_deg": run.mover.mount_pitch_error_deg,
+            "mount_roll_error_deg": run.mover.mount_roll_error_deg,
             "T_body_sensor_true": run.true_poses.T_body_sensor_true.tolist(),
             "T_body_sensor_nominal": run.true_poses.T_body_sensor_nominal.tolist(),
             "A_cloud_scene": A.tolist(),

@@ -33,24 +33,34 @@ class Part(BaseModel, frozen=True):
 
     shape "box": size_m = extents along the part's own x, y, z. "cylinder" (closed) and "tube"
     (open, seen from inside): the axis is the part's own x; size_m = (length, diameter, diameter).
+    "ring": a closed annulus about the part's own x (a rib or joint around a tube); size_m =
+    (length, outer diameter, inner diameter). ``arc_deg`` limits a tube or ring to an arc of
+    angles (from the part's own +y towards +z), e.g. the arch of a horseshoe tunnel.
     The part is rotated by rpy_deg (about its centre, fixed axes x, y, z) and then placed at
     centre_m. reflectivity in [0, 1] scales the simulated intensity.
     """
 
     name: str = Field(min_length=1)
     category: Category = "object"
-    shape: Literal["box", "cylinder", "tube"] = "box"
+    shape: Literal["box", "cylinder", "tube", "ring"] = "box"
     centre_m: Vec3
     size_m: Vec3
     rpy_deg: Vec3 = (0.0, 0.0, 0.0)
     reflectivity: float = Field(0.5, ge=0.0, le=1.0)
     sides: int = Field(24, ge=3, le=4096)
-    """Polygon sides of a cylinder or tube."""
+    """Polygon sides of a cylinder, tube or ring (of the whole circle, also for an arc)."""
+    arc_deg: tuple[float, float] | None = None
 
     @model_validator(mode="after")
     def _positive_size(self) -> Part:
         if min(self.size_m) <= 0.0:
             raise ValueError(f"part {self.name!r}: size_m must be positive, got {self.size_m}")
+        if self.shape == "ring" and not self.size_m[2] < self.size_m[1]:
+            raise ValueError(f"part {self.name!r}: a ring's inner diameter must be below its outer")
+        if self.arc_deg is not None and (
+            self.shape not in ("tube", "ring") or not self.arc_deg[0] < self.arc_deg[1]
+        ):
+            raise ValueError(f"part {self.name!r}: arc_deg needs a tube or ring and start < end")
         return self
 
     def rotation(self) -> NDArray[np.float64]:
@@ -72,6 +82,12 @@ class Part(BaseModel, frozen=True):
         """Triangle mesh in the scene frame: vertices (V, 3) metres, triangles (T, 3) indices."""
         if self.shape == "box":
             vertices, triangles = _box_mesh(np.asarray(self.size_m))
+        elif self.shape == "ring":
+            length, d_out, d_in = self.size_m
+            vertices, triangles = _ring_mesh(length, d_out / 2, d_in / 2, self.sides, self.arc_deg)
+        elif self.arc_deg is not None:
+            length, dy, _ = self.size_m
+            vertices, triangles = _arc_mesh(length, dy / 2, self.sides, self.arc_deg)
         else:
             length, dy, dz = self.size_m
             vertices, triangles = _cylinder_mesh(
@@ -107,6 +123,67 @@ def _cylinder_mesh(
     return vertices, np.concatenate(tris).astype(np.int64)
 
 
+def _arc_angles(sides: int, arc_deg: tuple[float, float] | None) -> NDArray[np.float64]:
+    if arc_deg is None:
+        return np.asarray(2 * np.pi * np.arange(sides) / sides)
+    a0, a1 = np.radians(arc_deg)
+    n = max(2, int(np.ceil(sides * (a1 - a0) / (2 * np.pi))) + 1)
+    return np.asarray(np.linspace(a0, a1, n))
+
+
+def _strip(n: int, base_a: int, base_b: int, closed: bool) -> list[NDArray[np.int64]]:
+    """Two triangles per quad between rings of n vertices starting at base_a and base_b."""
+    i = np.arange(n if closed else n - 1)
+    j = (i + 1) % n
+    return [
+        np.stack([base_a + i, base_a + j, base_b + i], 1),
+        np.stack([base_a + j, base_b + j, base_b + i], 1),
+    ]
+
+
+def _arc_mesh(
+    length: float, r: float, sides: int, arc_deg: tuple[float, float]
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    a = _arc_angles(sides, arc_deg)
+    ring = np.stack([np.zeros(len(a)), r * np.cos(a), r * np.sin(a)], axis=1)
+    vertices = np.concatenate([ring + [-length / 2, 0, 0], ring + [length / 2, 0, 0]])
+    return vertices, np.concatenate(_strip(len(a), 0, len(a), False)).astype(np.int64)
+
+
+def _ring_mesh(
+    length: float, r_out: float, r_in: float, sides: int, arc_deg: tuple[float, float] | None
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """A closed annular solid: inner and outer surfaces, both end faces (and an arc's ends)."""
+    a = _arc_angles(sides, arc_deg)
+    n = len(a)
+    closed = arc_deg is None
+    rings = []
+    for x in (-length / 2, length / 2):
+        for r in (r_in, r_out):
+            rings.append(np.stack([np.full(n, x), r * np.cos(a), r * np.sin(a)], axis=1))
+    vertices = np.concatenate(rings)  # 0: x- inner, 1: x- outer, 2: x+ inner, 3: x+ outer
+    tris = []
+    for pa, pb in ((0, 2), (1, 3), (0, 1), (2, 3)):
+        tris += _strip(n, pa * n, pb * n, closed)
+    if not closed:
+        for k in (0, n - 1):  # the arc's two end caps
+            q = [k, n + k, 3 * n + k, 2 * n + k]
+            tris.append(np.array([[q[0], q[1], q[2]], [q[0], q[2], q[3]]]))
+    return vertices, np.concatenate(tris).astype(np.int64)
+
+
+class Niche(BaseModel, frozen=True):
+    """A recess in a corridor wall (or a horseshoe tunnel's wall): it opens at x_m along x for
+    length_m, from z0_m to z1_m, depth_m deep, on the left (+y) or right (-y) wall."""
+
+    x_m: float
+    length_m: float = Field(gt=0.0)
+    z0_m: float = Field(ge=0.0)
+    z1_m: float
+    depth_m: float = Field(gt=0.0)
+    side: Literal["left", "right"] = "left"
+
+
 class PillarSpec(BaseModel, frozen=True):
     """A square pillar standing on the floor (the paper's movable objects, Sec. 4)."""
 
@@ -120,21 +197,25 @@ class PillarSpec(BaseModel, frozen=True):
 _SCENE_DEFAULTS: dict[str, dict[str, float]] = {
     "corridor": {"length_m": 15.0, "bracket_spacing_m": 2.5},
     "tube": {"length_m": 24.0, "bracket_spacing_m": 3.0},
+    "horseshoe": {"length_m": 15.0, "bracket_spacing_m": 3.0, "width_m": 3.0},
 }
 
 
 class SceneParams(BaseModel, frozen=True):
     """What the scene holds. Fields left unset get the defaults of ``kind`` (stored resolved)."""
 
-    kind: Literal["corridor", "tube"] = "corridor"
+    kind: Literal["corridor", "tube", "horseshoe"] = "corridor"
     length_m: float = Field(15.0, gt=0.0)
     """Corridor 15 m, tube 24 m by default."""
     chainage_m: float = 0.0
     """Tube chainage of the scene's x = 0."""
     width_m: float = Field(2.2, gt=0.5)
-    """Corridor only."""
+    """Corridor and horseshoe (between the walls)."""
     height_m: float = Field(3.0, gt=0.5)
     """Corridor only."""
+    spring_height_m: float = Field(1.5, gt=0.0)
+    """Horseshoe only: height of the walls, where the semicircular arch (radius width / 2)
+    springs from."""
     diameter_m: float = Field(3.5, gt=0.5)
     """Tube only (inner diameter; the polygon's vertices lie on this circle)."""
     tube_sides: int = Field(128, ge=8)
@@ -148,6 +229,10 @@ class SceneParams(BaseModel, frozen=True):
     tray_height_m: float = 1.2
     """Height of the tray's underside; it runs along the right (-y) wall."""
     guideway: bool = True
+    brackets: bool = True
+    """Brackets on both walls every ``bracket_spacing_m``."""
+    niches: tuple[Niche, ...] = ()
+    """Corridor and horseshoe walls only."""
     pillars: tuple[PillarSpec, ...] = ()
     """Corridor default: pillars of 5, 10 and 15 cm at 27 %, 50 %, 73 % of the length."""
     extra_parts: tuple[Part, ...] = ()
@@ -174,7 +259,7 @@ class SceneParams(BaseModel, frozen=True):
 
 def scene_parts(scene: SceneParams) -> list[Part]:
     """Every part of the scene (before any change), names unique."""
-    parts = _corridor(scene) if scene.kind == "corridor" else _tube(scene)
+    parts = {"corridor": _corridor, "tube": _tube, "horseshoe": _horseshoe}[scene.kind](scene)
     parts += [
         Part(
             name=p.name,
@@ -194,6 +279,8 @@ def scene_parts(scene: SceneParams) -> list[Part]:
 
 
 def _bracket_xs(scene: SceneParams) -> list[float]:
+    if not scene.brackets:
+        return []
     s = scene.bracket_spacing_m
     return [s / 2 + k * s for k in range(int(math.floor(scene.length_m / s + 0.5)))]
 
@@ -205,10 +292,9 @@ def _corridor(scene: SceneParams) -> list[Part]:
     shell = (
         ("floor", (xc, 0, -t / 2), (xl, W + 2 * t, t)),
         ("ceiling", (xc, 0, H + t / 2), (xl, W + 2 * t, t)),
-        ("wall_left", (xc, W / 2 + t / 2, H / 2), (xl, t, H + 2 * t)),
-        ("wall_right", (xc, -W / 2 - t / 2, H / 2), (xl, t, H + 2 * t)),
     )
     parts = [Part(name=n, category="structure", centre_m=c, size_m=s) for n, c, s in shell]
+    parts += _walls(scene, H)
     if scene.guideway:
         parts.append(
             Part(
@@ -229,6 +315,110 @@ def _corridor(scene: SceneParams) -> list[Part]:
                     name=f"bracket_{side}{k:02d}",
                     category="fixture",
                     centre_m=(x, sign * (W / 2 - by / 2), scene.bracket_height_m),
+                    size_m=(bx, by, bz),
+                    reflectivity=0.8,
+                )
+            )
+    return parts
+
+
+def _walls(scene: SceneParams, top_m: float) -> list[Part]:
+    """The two side walls up to ``top_m``, cut where a niche opens, with the niches' boxes."""
+    L, m, W = scene.length_m, scene.margin_m, scene.width_m
+    t = 0.1
+    parts: list[Part] = []
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        y = sign * (W / 2 + t / 2)
+        niches = sorted((n for n in scene.niches if n.side == side), key=lambda n: n.x_m)
+        x0, k = -m, 0
+
+        def wall(
+            a: float, b: float, z0: float, z1: float, name: str, y: float = y, out: list = parts
+        ) -> None:
+            if b - a > 1e-6 and z1 - z0 > 1e-6:
+                out.append(
+                    Part(
+                        name=name,
+                        category="structure",
+                        centre_m=((a + b) / 2, y, (z0 + z1) / 2),
+                        size_m=(b - a, t, z1 - z0),
+                    )
+                )
+
+        for n in niches:
+            a, b = n.x_m, n.x_m + n.length_m
+            wall(x0, a, -t, top_m + t, f"wall_{side}_{k}")
+            wall(a, b, -t, n.z0_m, f"wall_{side}_{k}_below")
+            wall(a, b, n.z1_m, top_m + t, f"wall_{side}_{k}_above")
+            back_y = sign * (W / 2 + n.depth_m + t / 2)
+            depth = (n.x_m + n.length_m / 2, sign * (W / 2 + n.depth_m / 2))
+            parts += [
+                Part(
+                    name=f"niche_{side}_{k}_back",
+                    category="structure",
+                    centre_m=(depth[0], back_y, (n.z0_m + n.z1_m) / 2),
+                    size_m=(n.length_m + 2 * t, t, n.z1_m - n.z0_m + 2 * t),
+                ),
+                Part(
+                    name=f"niche_{side}_{k}_floor",
+                    category="structure",
+                    centre_m=(depth[0], depth[1], n.z0_m - t / 2),
+                    size_m=(n.length_m, n.depth_m, t),
+                ),
+                Part(
+                    name=f"niche_{side}_{k}_top",
+                    category="structure",
+                    centre_m=(depth[0], depth[1], n.z1_m + t / 2),
+                    size_m=(n.length_m, n.depth_m, t),
+                ),
+            ]
+            for end, xe in (("start", a - t / 2), ("end", b + t / 2)):
+                parts.append(
+                    Part(
+                        name=f"niche_{side}_{k}_{end}",
+                        category="structure",
+                        centre_m=(xe, depth[1], (n.z0_m + n.z1_m) / 2),
+                        size_m=(t, n.depth_m, n.z1_m - n.z0_m),
+                    )
+                )
+            x0, k = b, k + 1
+        wall(x0, L + m, -t, top_m + t, f"wall_{side}" if not niches else f"wall_{side}_{k}")
+    return parts
+
+
+def _horseshoe(scene: SceneParams) -> list[Part]:
+    """Flat floor, vertical walls to the spring line, a semicircular arch (radius width / 2)."""
+    L, m, W, h = scene.length_m, scene.margin_m, scene.width_m, scene.spring_height_m
+    t, xc, xl = 0.1, L / 2, L + 2 * m
+    parts = [
+        Part(
+            name="floor", category="structure", centre_m=(xc, 0, -t / 2), size_m=(xl, W + 2 * t, t)
+        ),
+        Part(
+            name="arch",
+            category="structure",
+            shape="tube",
+            centre_m=(xc, 0, h),
+            size_m=(xl, W, W),
+            arc_deg=(-2.0, 182.0),
+            sides=128,
+        ),
+    ]
+    parts += _walls(scene, h)
+    if scene.guideway:
+        parts.append(
+            Part(
+                name="guideway", category="fixture", centre_m=(xc, 0, 0.04), size_m=(xl, 0.5, 0.08)
+            )
+        )
+    bx, by, bz = scene.bracket_size_m
+    for k, x in enumerate(_bracket_xs(scene)):
+        for side, sign in (("L", 1.0), ("R", -1.0)):
+            parts.append(
+                Part(
+                    name=f"bracket_{side}{k:02d}",
+                    category="fixture",
+                    centre_m=(x, sign * (W / 2 - by / 2), min(scene.bracket_height_m, h - bz)),
                     size_m=(bx, by, bz),
                     reflectivity=0.8,
                 )

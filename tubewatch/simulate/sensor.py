@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,6 +43,20 @@ class SensorParams(BaseModel, frozen=True):
     """Standard deviation of the Gaussian range noise."""
     dropout_fraction: float = Field(0.0, ge=0.0, lt=1.0)
     """Share of beams that return nothing (NaN), at random."""
+    range_noise_per_m: float = Field(0.0, ge=0.0)
+    """Growth of the range noise with range: sigma(r) = range_noise_m + range_noise_per_m * r."""
+    incidence_noise: float = Field(0.0, ge=0.0)
+    """Growth with incidence: sigma *= 1 + incidence_noise * (1 / cos(incidence) - 1)."""
+    beam_divergence_mrad: float = Field(0.0, ge=0.0, le=50.0)
+    """Full divergence of a beam. Above 0 each beam is cast as five rays over its footprint;
+    at a depth edge their echoes mix into one range between the surfaces (a mixed pixel)."""
+    mixed_pixel_max_m: float = Field(1.0, gt=0.0)
+    """Echoes of one beam closer together than this merge into one range; farther apart, the
+    stronger group is reported."""
+    dark_reflectivity: float = Field(0.0, ge=0.0, le=1.0)
+    """Surfaces less reflective than this return nothing (black cables, wet soot)."""
+    dropped_line_fraction: float = Field(0.0, ge=0.0, lt=1.0)
+    """Share of rotations lost whole (a dropped packet), at random."""
     mount: MountParams = DEFAULT_MOUNT
 
     @model_validator(mode="after")
@@ -212,19 +227,25 @@ def simulate_run(
         b = min(a + chunk, n_lines)
         t = (line_t[a:b, None] + beam_dt[None, :]).reshape(-1)
         origin, direction = _rays(traj, t, d_body, t_bs, b - a)
-        rays = np.concatenate([origin, direction], axis=1).astype(np.float32)
-        hit = raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
-        t_hit = hit["t_hit"].numpy().astype(np.float64)
-        gid = hit["geometry_ids"].numpy().astype(np.int64)
-        hit_part = gid_to_part[np.where(gid < len(gid_to_part) - 1, gid, len(gid_to_part) - 1)]
-        cos_inc = np.abs(np.einsum("ij,ij->i", hit["primitive_normals"].numpy(), direction))
-        r = (
-            t_hit + rng.normal(0.0, sensor.range_noise_m, size=len(t_hit))
-            if sensor.range_noise_m
-            else t_hit
-        )
+        if sensor.beam_divergence_mrad > 0.0:
+            r, hit_part, cos_inc = _cast_divergent(
+                raycaster, origin, direction, traj, t, sensor, gid_to_part, reflectivity, rng
+            )
+        else:
+            rays = np.concatenate([origin, direction], axis=1).astype(np.float32)
+            hit = raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
+            t_hit = hit["t_hit"].numpy().astype(np.float64)
+            gid = hit["geometry_ids"].numpy().astype(np.int64)
+            hit_part = gid_to_part[np.where(gid < len(gid_to_part) - 1, gid, len(gid_to_part) - 1)]
+            cos_inc = np.abs(np.einsum("ij,ij->i", hit["primitive_normals"].numpy(), direction))
+            if sensor.dark_reflectivity > 0.0:
+                dark = (hit_part >= 0) & (reflectivity[hit_part] < sensor.dark_reflectivity)
+                t_hit = np.where(dark, np.inf, t_hit)
+            r = t_hit
+        if sensor.range_noise_m or sensor.range_noise_per_m:
+            r = r + rng.normal(0.0, 1.0, size=len(r)) * _noise_sigma(sensor, r, cos_inc)
         # A real scanner reports nothing (inf) beyond its range; NaN for a random dropout.
-        r = np.where(np.isfinite(t_hit) & (r <= sensor.max_range_m), r, np.inf)
+        r = np.where(np.isfinite(r) & (r <= sensor.max_range_m), r, np.inf)
         if sensor.dropout_fraction:
             r = np.where(rng.random(len(r)) < sensor.dropout_fraction, np.nan, r)
         ranges[a:b] = r.reshape(b - a, K)
@@ -235,10 +256,14 @@ def simulate_run(
         on_progress(b / max(n_lines, 1), "simulate")
 
     inc, t_inc = sensor.angle_increment_rad, 1.0 / sensor.pulse_rate_hz
+    kept = np.arange(n_lines)
+    if sensor.dropped_line_fraction:
+        kept = kept[rng.random(n_lines) >= sensor.dropped_line_fraction]
     lines = [
         ScanLine(float(line_t[k]), sensor.angle_min_rad, inc, ranges[k], intensity[k], t_inc)
-        for k in range(n_lines)
+        for k in kept
     ]
+    labels = labels[kept]
     last_beam = float(line_t[-1] + beam_dt[-1]) if n_lines else mover.start_time_s
     odometry = make_odometry(traj, mover.start_time_s, last_beam)
     return SimulatedRun(
@@ -252,6 +277,85 @@ def simulate_run(
         mover=mover,
         seed=seed,
     )
+
+
+def _noise_sigma(
+    sensor: SensorParams, r: NDArray[np.float64], cos_inc: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Per-beam range noise: grows with range and with incidence (a grazing beam's footprint
+    spreads along the surface)."""
+    rr = np.where(np.isfinite(r), r, 0.0)
+    sigma = sensor.range_noise_m + sensor.range_noise_per_m * rr
+    if sensor.incidence_noise:
+        c = np.clip(np.nan_to_num(cos_inc, nan=1.0), 0.05, 1.0)
+        sigma = sigma * (1.0 + sensor.incidence_noise * (1.0 / c - 1.0))
+    return np.asarray(sigma, dtype=np.float64)
+
+
+# Sub-rays of a divergent beam: its centre and four points on half its footprint's radius,
+# two in the scan plane and two across it.
+_SUB_RAYS = np.array([(0.0, 0.0), (0.5, 0.0), (-0.5, 0.0), (0.0, 0.5), (0.0, -0.5)])
+
+
+def _cast_divergent(
+    raycaster: Any,
+    origin: NDArray[np.float64],
+    direction: NDArray[np.float64],
+    traj: TrueTrajectory,
+    t: NDArray[np.float64],
+    sensor: SensorParams,
+    gid_to_part: NDArray[np.int32],
+    reflectivity: NDArray[np.float32],
+    rng: np.random.Generator,
+) -> tuple[NDArray[np.float64], NDArray[np.int32], NDArray[np.float64]]:
+    """Range, part and incidence cosine of each beam cast as five rays over its footprint.
+
+    Each ray's echo weighs reflectivity * cos(incidence) / range^2; echoes within
+    ``mixed_pixel_max_m`` of each other merge into their weighted mean range (at a depth edge, a
+    point between the two surfaces: a mixed pixel); farther apart, the stronger group wins.
+    """
+    import open3d as o3d
+
+    half = 0.5e-3 * sensor.beam_divergence_mrad
+    # The scan plane's normal (the sensor's x) through the true mount, body frame.
+    across = traj.T_body_sensor_true[:3, 0]
+    in_plane = np.cross(across, direction)
+    in_plane /= np.linalg.norm(in_plane, axis=1, keepdims=True)
+    n = len(direction)
+    t_sub = np.empty((n, len(_SUB_RAYS)))
+    part_sub = np.empty((n, len(_SUB_RAYS)), dtype=np.int32)
+    cos_sub = np.empty((n, len(_SUB_RAYS)))
+    for j, (u, v) in enumerate(_SUB_RAYS):
+        d = direction + half * (u * in_plane + v * across[None, :])
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        rays = np.concatenate([origin, d], axis=1).astype(np.float32)
+        hit = raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t_sub[:, j] = hit["t_hit"].numpy()
+        gid = hit["geometry_ids"].numpy().astype(np.int64)
+        part_sub[:, j] = gid_to_part[
+            np.where(gid < len(gid_to_part) - 1, gid, len(gid_to_part) - 1)
+        ]
+        cos_sub[:, j] = np.abs(np.einsum("ij,ij->i", hit["primitive_normals"].numpy(), d))
+    hit_any = np.isfinite(t_sub) & (part_sub >= 0)
+    refl = np.where(hit_any, reflectivity[np.where(part_sub >= 0, part_sub, -1)], 0.0)
+    refl = np.where(refl < sensor.dark_reflectivity, 0.0, refl)
+    w = np.where(
+        hit_any, refl * cos_sub / np.maximum(np.where(hit_any, t_sub, 1.0), 0.05) ** 2, 0.0
+    )
+    tt = np.where(w > 0, t_sub, np.nan)
+    t_min = np.nanmin(np.where(w > 0, tt, np.inf), axis=1)
+    near = (w > 0) & (tt <= t_min[:, None] + sensor.mixed_pixel_max_m)
+    far = (w > 0) & ~near
+    w_near, w_far = (w * near).sum(axis=1), (w * far).sum(axis=1)
+    use = np.where((w_far > w_near)[:, None], far, near)
+    wu = w * use
+    total = wu.sum(axis=1)
+    r = np.where(total > 0, (wu * np.nan_to_num(tt)).sum(axis=1) / np.maximum(total, 1e-30), np.inf)
+    strongest = np.argmax(wu, axis=1)
+    rows = np.arange(n)
+    part = np.where(total > 0, part_sub[rows, strongest], -1).astype(np.int32)
+    cos_inc = np.where(total > 0, cos_sub[rows, strongest], 1.0)
+    return r, part, cos_inc
 
 
 def _rays(
