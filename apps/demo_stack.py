@@ -20,7 +20,7 @@ from typing import Any
 import httpx
 
 from backend.cli import create_admin_token
-from backend.settings import Settings
+from backend.core.settings import Settings
 
 
 def _wait_healthy(base: str, process: subprocess.Popen[bytes], log: Path, timeout_s: float) -> None:

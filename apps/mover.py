@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import hashlib
 import math
 import os
 import random
@@ -21,34 +20,31 @@ import sys
 import time
 import uuid
 from collections import deque
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 from urllib.parse import urlsplit, urlunsplit
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from tubewatch.scan.protocol import (
-    DEFAULT_MAX_BEAMS,
     AckFrame,
     ErrorCode,
     ErrorFrame,
     ProtocolError,
     ResumeFrame,
     RunHeader,
+    RunPlan,
     SensorModel,
     decode_frame,
-    encode_end_of_run,
-    encode_odometry,
     encode_run_header,
-    encode_scan_line,
+    header_for_rosbag,
 )
+from tubewatch.scan.protocol import encode_run as encode_run  # the frames this client sends
 from tubewatch.scan.types import Odometry, ProgressFn, ScanLine, no_progress
 
 if TYPE_CHECKING:  # imported where used: replaying a bag needs no simulator, and back
-    from tubewatch.io.rosbag import RosbagRun
     from tubewatch.simulate import SimulatedRun
 
 DEFAULT_STREAM_PATH = "/api/v1/stream/mover"
@@ -98,96 +94,6 @@ def stream_url(server_url: str) -> str:
     return urlunsplit((scheme, parts.netloc, path, parts.query, ""))
 
 
-# --- planning: which frame is sent when --------------------------------------------------------
-
-
-class _Plan:
-    """The run's data frames in timestamp order; frame k (0-based) has sequence k + 1.
-
-    Frames are encoded only when first sent, so a long run is never held encoded twice.
-    At equal timestamps odometry goes first, so a line never waits for its pose.
-    """
-
-    def __init__(self, lines: Sequence[ScanLine], odometry: Odometry) -> None:
-        t_odo = np.asarray(odometry.timestamps_s, dtype=np.float64)
-        chainage = np.asarray(odometry.chainage_m, dtype=np.float64)
-        if t_odo.ndim != 1 or chainage.shape != t_odo.shape:
-            raise ValueError(
-                f"odometry timestamps {t_odo.shape} and chainage {chainage.shape} must be (M,)"
-            )
-        attitude = odometry.attitude_wxyz
-        if attitude is not None and np.asarray(attitude).shape != (len(t_odo), 4):
-            raise ValueError(f"odometry attitude must be ({len(t_odo)}, 4)")
-        if len(t_odo) == 0 or len(lines) == 0:
-            raise ValueError(
-                f"a run needs scan lines and odometry, got {len(lines)} lines and "
-                f"{len(t_odo)} odometry samples"
-            )
-        if not np.isfinite(t_odo).all() or not np.isfinite(chainage).all():
-            raise ValueError("odometry holds NaN or inf timestamps or chainages")
-        if len(t_odo) > 1 and not (np.diff(t_odo) > 0).all():
-            i = int(np.flatnonzero(np.diff(t_odo) <= 0)[0]) + 1
-            raise ValueError(f"odometry time does not increase at sample {i}")
-        t_lines = np.array([line.timestamp_s for line in lines], dtype=np.float64)
-        if not np.isfinite(t_lines).all():
-            raise ValueError("a scan line has a NaN or inf timestamp")
-        if len(t_lines) > 1 and (np.diff(t_lines) < 0).any():
-            i = int(np.flatnonzero(np.diff(t_lines) < 0)[0]) + 1
-            raise ValueError(f"scan line time goes backwards at line {i}")
-        if attitude is not None:
-            norms = np.linalg.norm(np.asarray(attitude, dtype=np.float64), axis=1)
-            if not (np.abs(norms - 1.0) < 1e-3).all():
-                i = int(np.flatnonzero(~(np.abs(norms - 1.0) < 1e-3))[0])
-                raise ValueError(f"odometry attitude {i} is not a unit quaternion")
-        for i, line in enumerate(lines):
-            try:
-                # Encoding checks every field (about 3 us a line); better now than mid-run.
-                encode_scan_line(1, line, max_beams=DEFAULT_MAX_BEAMS)
-            except ProtocolError as err:
-                raise ValueError(f"scan line {i} cannot be sent: {err.message}") from None
-        self.lines = lines
-        self.odometry = odometry
-        times = np.concatenate([t_odo, t_lines])
-        kinds = np.concatenate([np.zeros(len(t_odo), np.int8), np.ones(len(t_lines), np.int8)])
-        index = np.concatenate([np.arange(len(t_odo)), np.arange(len(t_lines))])
-        order = np.lexsort((kinds, times))
-        self.times_s = times[order]
-        self._kinds = kinds[order]
-        self._index = index[order]
-        self.end_sequence = len(order) + 1
-
-    def encode(self, sequence: int) -> bytes:
-        """The frame with this sequence number (END_OF_RUN for the last)."""
-        if sequence == self.end_sequence:
-            return encode_end_of_run(sequence)
-        k = sequence - 1
-        i = int(self._index[k])
-        if self._kinds[k] == 0:
-            attitude = (
-                None if self.odometry.attitude_wxyz is None else self.odometry.attitude_wxyz[i]
-            )
-            return encode_odometry(
-                sequence,
-                float(self.odometry.timestamps_s[i]),
-                float(self.odometry.chainage_m[i]),
-                attitude,
-            )
-        return encode_scan_line(sequence, self.lines[i], max_beams=DEFAULT_MAX_BEAMS)
-
-    def time_of(self, sequence: int) -> float:
-        """The timestamp a frame is due at (END_OF_RUN: the last frame's)."""
-        if len(self.times_s) == 0:
-            return 0.0
-        return float(self.times_s[min(sequence, self.end_sequence - 1) - 1])
-
-
-def encode_run(lines: Sequence[ScanLine], odometry: Odometry) -> Iterator[bytes]:
-    """Every data frame of a run as :func:`stream_run` numbers them: 1, 2, ..., END_OF_RUN."""
-    plan = _Plan(lines, odometry)
-    for sequence in range(1, plan.end_sequence + 1):
-        yield plan.encode(sequence)
-
-
 # --- the client --------------------------------------------------------------------------------
 
 
@@ -196,7 +102,7 @@ class _Client:
 
     def __init__(
         self,
-        plan: _Plan,
+        plan: RunPlan,
         header: RunHeader,
         *,
         speed_factor: float | None,
@@ -393,7 +299,7 @@ async def stream_run(
         raise ValueError("token is empty: the server needs the mover's bearer token")
     url = stream_url(server_url)
     client = _Client(
-        _Plan(lines, odometry),
+        RunPlan(lines, odometry),
         header,
         speed_factor=speed_factor,
         on_progress=on_progress,
@@ -449,58 +355,6 @@ async def stream_run(
 
 
 # --- convenience: simulated runs and ROS bags --------------------------------------------------
-
-
-def header_for_rosbag(
-    run: RosbagRun, *, tube_id: str, run_id: str | None = None, source: str = ""
-) -> RunHeader:
-    """A run header describing a :class:`tubewatch.io.rosbag.RosbagRun`.
-
-    The sensor model is estimated from the scans: rotation from the median line period,
-    pulse rate from the median time_increment (or, without one, from the angle increment
-    and rotation, assuming beams fire evenly around the circle), field of view from the
-    beams. Without a /tf_static mount the sensor frame is the body frame. The default
-    run id is derived from the data, so replaying the same bag again resumes, never
-    duplicates.
-    """
-    lines = run.lines
-    if not lines:
-        raise ValueError("the bag holds no scan lines")
-    times = np.array([line.timestamp_s for line in lines])
-    period = float(np.median(np.diff(times))) if len(times) > 1 else 0.05
-    rotation_hz = 1.0 / period if period > 0 else 20.0
-    increments = [line.time_increment_s for line in lines if line.time_increment_s]
-    angle_step = abs(float(np.median([line.angle_increment_rad for line in lines])))
-    if increments:
-        pulse_rate_hz = 1.0 / float(np.median(increments))
-    elif angle_step > 0:
-        pulse_rate_hz = rotation_hz * 2.0 * math.pi / angle_step
-    else:
-        pulse_rate_hz = SensorModel().pulse_rate_hz
-    n_beams = max(len(line.ranges_m) for line in lines)
-    fov_rad = min(2.0 * math.pi, max(angle_step * max(n_beams - 1, 1), 1e-6))
-    chainage = run.odometry.chainage_m
-    direction = 1 if chainage[-1] >= chainage[0] else -1
-    if run_id is None:
-        key = f"{tube_id}|{len(lines)}|{times[0]!r}|{times[-1]!r}|{len(chainage)}|{chainage[0]!r}"
-        run_id = "bag-" + hashlib.sha256(key.encode()).hexdigest()[:20]
-    mount = run.T_body_sensor if run.T_body_sensor is not None else np.eye(4)
-    return RunHeader(
-        run_id=run_id,
-        tube_id=tube_id,
-        direction=direction,
-        sensor=SensorModel(
-            model=f"ros:{run.scan_topic}",
-            rotation_hz=min(rotation_hz, 1000.0),
-            pulse_rate_hz=pulse_rate_hz,
-            fov_rad=fov_rad,
-            min_range_m=run.min_range_m,
-            max_range_m=run.max_range_m,
-        ),
-        T_body_sensor=tuple(tuple(float(v) for v in row) for row in mount),
-        start_chainage_m=float(chainage[0]),
-        source=source[:256],
-    )
 
 
 async def stream_rosbag(

@@ -19,7 +19,7 @@ import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
-from backend.settings import Settings
+from backend.core.settings import Settings
 
 log = logging.getLogger("tubewatch.serve")
 
@@ -41,8 +41,8 @@ def _describe(settings: Settings) -> str:
 
 
 def _check_or_migrate(settings: Settings, migrate: bool | None) -> int:
-    from backend.db import UnmigratedDatabaseError, ensure_migrated, make_engine
-    from backend.db import migrate as run_migrations
+    from backend.core.db import UnmigratedDatabaseError, ensure_migrated, make_engine
+    from backend.core.db import migrate as run_migrations
 
     # The embedded database belongs to this data directory alone: bring it up to date.
     if migrate or (migrate is None and (settings.embedded or settings.auto_migrate)):
@@ -139,7 +139,7 @@ class WorkerKeeper:
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from backend.main import create_app
+    from backend.api.app import create_app
 
     settings = _settings(args)
     code = _check_or_migrate(settings, args.migrate)
@@ -177,8 +177,8 @@ def _stop_serving(signum: int, _frame: object) -> None:
 
 def create_admin_token(settings: Settings, role: str = "admin", name: str = "") -> str:
     """A new token of ``role``; returns the secret (stored only as its sha256)."""
-    from backend.auth import create_token
-    from backend.db import make_engine, make_sessionmaker
+    from backend.core.db import make_engine, make_sessionmaker
+    from backend.core.security import create_token
 
     engine = make_engine(settings)
     try:
@@ -200,7 +200,7 @@ def cmd_token_create(args: argparse.Namespace) -> int:
 
 
 def cmd_migrate(args: argparse.Namespace) -> int:
-    from backend.db import downgrade, migrate
+    from backend.core.db import downgrade, migrate
 
     settings = _settings(args)
     if args.downgrade:

@@ -210,7 +210,7 @@ class Anomaly(Base):
     local_chainage_m: Mapped[float] = mapped_column(sa.Float)
     """Chainage in the scan files' own x (the core's ``chainage_m``)."""
     chainage_m: Mapped[float] = mapped_column(sa.Float)
-    """Tube chainage (see ``worker.comparison.tube_chainage``)."""
+    """Tube chainage (``backend.services.chainage.file_to_tube_m`` + the local value)."""
     max_deviation_m: Mapped[float] = mapped_column(sa.Float)
     mean_deviation_m: Mapped[float] = mapped_column(sa.Float)
     n_points: Mapped[int] = mapped_column(sa.Integer)

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import sys
 
-from backend.db import make_engine, migrate, wait_for_database
-from backend.settings import Settings
+from backend.core.db import make_engine, migrate, wait_for_database
+from backend.core.settings import Settings
 
 
 def main() -> int:

@@ -241,6 +241,50 @@ class AnomalyReview(BaseModel):
     note: str = Field(default="", max_length=10_000)
 
 
+# --- viewer links and reports ----------------------------------------------------------
+
+
+class ViewerLinkPublic(BaseModel):
+    comparison_id: int
+    url: str = Field(description="Open this in a browser (or an iframe): the 3D viewer.")
+    ticket: str
+    expires_at: datetime
+
+
+class ViewerSessionPublic(BaseModel):
+    """What the viewer needs besides the points (``GET /viewer/viewer.npz``)."""
+
+    tube_name: str
+    segment: SegmentPublic
+    comparison: ComparisonPublic
+    anomalies: list[AnomalyPublic]
+    chainage_offset_m: float = Field(description="Tube chainage of the viewer frame's x = 0.")
+    envelope: dict[str, Any] | None = Field(description="params.tube.envelope, or None.")
+    viewer_sha256: str
+    expires_at: datetime
+
+
+class DeviationProfilePublic(BaseModel):
+    """|deviation| per chainage bin of both clouds (empty bins are None).
+
+    chainage_m: (B,) bin centres, tube chainage.  comparison_max_mm, comparison_p95_mm,
+    reference_max_mm, reference_p95_mm: (B,), the max and the 95th percentile of |deviation| of
+    the points in a bin.  threshold_mm: the comparison's threshold.
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    comparison_id: int
+    bin_m: float
+    threshold_mm: float
+    chainage_m: list[float]
+    comparison_max_mm: list[float | None]
+    comparison_p95_mm: list[float | None]
+    reference_max_mm: list[float | None]
+    reference_p95_mm: list[float | None]
+    points: int
+
+
 # --- health -----------------------------------------------------------------------------
 
 

@@ -7,24 +7,14 @@ dashboard got from ``POST /api/v1/comparisons/{id}/viewer-link``); the viewer pa
 
 from __future__ import annotations
 
-import io
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
 import httpx
-import numpy as np
 
-TICKET_HEADER = "X-Viewer-Ticket"
-ARRAYS = (
-    "reference_points",
-    "comparison_points",
-    "reference_deviation_m",
-    "comparison_deviation_m",
-    "reference_labels",
-    "comparison_labels",
-)
+from tubewatch.io.viewer import TICKET_HEADER, ViewerArtefact
 
 
 class TicketRefusedError(Exception):
@@ -33,10 +23,10 @@ class TicketRefusedError(Exception):
 
 @dataclass(frozen=True)
 class ViewerData:
-    """A comparison as the API returned it: the session JSON and the viewer NPZ's arrays."""
+    """A comparison as the API returned it: the session JSON and the viewer artefact."""
 
     session: dict[str, Any]
-    arrays: dict[str, np.ndarray]
+    artefact: ViewerArtefact
 
 
 class ViewerApi:
@@ -45,7 +35,7 @@ class ViewerApi:
     def __init__(self, base_url: str, timeout_s: float = 60.0, cache_size: int = 2) -> None:
         self.base_url = base_url.rstrip("/")
         self._http = httpx.Client(base_url=self.base_url, timeout=timeout_s)
-        self._cache: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
+        self._cache: OrderedDict[str, ViewerArtefact] = OrderedDict()
         self._cache_size = cache_size
         self._lock = threading.Lock()  # viser runs connect callbacks on a thread pool
 
@@ -61,24 +51,23 @@ class ViewerApi:
         return r.json()
 
     def load(self, ticket: str) -> ViewerData:
-        """Session and arrays; the arrays come from the cache when the NPZ's hash is known."""
+        """Session and artefact; the artefact comes from the cache when its hash is known."""
         session = self.session(ticket)
-        sha = session["viewer_sha256"]
+        sha = str(session["viewer_sha256"])
         with self._lock:
-            arrays = self._cache.get(sha)
-        if arrays is None:
+            artefact = self._cache.get(sha)
+        if artefact is None:
             r = self._http.get("/api/v1/viewer/viewer.npz", headers={TICKET_HEADER: ticket})
             if r.status_code in (401, 403, 404, 409):
                 raise TicketRefusedError(_detail(r))
             r.raise_for_status()
-            with np.load(io.BytesIO(r.content)) as npz:
-                arrays = {k: npz[k] for k in ARRAYS}
+            artefact = ViewerArtefact.read(r.content)
         with self._lock:
-            self._cache[sha] = arrays
+            self._cache[sha] = artefact
             self._cache.move_to_end(sha)
             while len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
-        return ViewerData(session, arrays)
+        return ViewerData(session, artefact)
 
 
 def _detail(r: httpx.Response) -> str:

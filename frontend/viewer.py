@@ -26,7 +26,7 @@ import httpx
 import numpy as np
 import viser
 
-from frontend.api import TICKET_HEADER, TicketRefusedError, ViewerApi, ViewerData
+from frontend.api import TicketRefusedError, ViewerApi, ViewerData
 from frontend.gate import Gate, ticket_of
 from frontend.scene import (
     BLUE,
@@ -45,6 +45,7 @@ from frontend.scene import (
     envelope_outline,
     level_of_detail,
 )
+from tubewatch.io.viewer import TICKET_HEADER
 
 log = logging.getLogger("tubewatch.viewer")
 
@@ -102,9 +103,9 @@ class ClientView:
 
     def __init__(self, client: viser.ClientHandle, data: ViewerData, max_overview: int) -> None:
         self.client, self.session = client, data.session
-        a = data.arrays
-        ref = Cloud(a["reference_points"], a["reference_deviation_m"], a["reference_labels"])
-        cmp = Cloud(a["comparison_points"], a["comparison_deviation_m"], a["comparison_labels"])
+        a = data.artefact
+        ref = Cloud(a.reference_points, a.reference_deviation_m, a.reference_labels)
+        cmp = Cloud(a.comparison_points, a.comparison_deviation_m, a.comparison_labels)
         self.anomalies = list(self.session["anomalies"])
         self.boxes_min = np.array([x["bbox_min"] for x in self.anomalies]).reshape(-1, 3)
         self.boxes_max = np.array([x["bbox_max"] for x in self.anomalies]).reshape(-1, 3)
@@ -131,7 +132,7 @@ class ClientView:
         if len(both) == 0:
             both = np.zeros((1, 3), np.float32)
         self.lo, self.hi = both.min(axis=0), both.max(axis=0)
-        self.total_points = len(a["reference_points"]) + len(a["comparison_points"])
+        self.total_points = len(a.reference_points) + len(a.comparison_points)
         self.handles: dict[str, Any] = {}
         self.labels: list[Any] = []
 

@@ -1,6 +1,6 @@
 """Alembic environment: one chain of migrations for SQLite and PostgreSQL.
 
-The URL comes from the caller (``backend.db.alembic_config`` sets it) or, when run as
+The URL comes from the caller (``backend.core.db.alembic_config`` sets it) or, when run as
 ``alembic upgrade head``, from the service settings (DATABASE_URL or the embedded SQLite file).
 SQLite cannot ALTER most things in place, so migrations render as batch operations there.
 """
@@ -12,9 +12,9 @@ from logging.config import fileConfig
 import sqlalchemy as sa
 from alembic import context
 
-import backend.alarm_models  # noqa: F401  (its tables join Base.metadata)
+import backend.alarms.models  # noqa: F401  (its tables join Base.metadata)
+from backend.core.settings import Settings
 from backend.models import Base
-from backend.settings import Settings
 
 config = context.config
 if config.config_file_name is not None and not config.attributes.get("skip_logging"):

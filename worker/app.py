@@ -10,8 +10,8 @@ from typing import Any
 
 from celery import signals
 
-from backend.broker import make_celery, send_comparison
-from backend.settings import get_settings
+from backend.core.broker import make_celery, send_comparison
+from backend.core.settings import get_settings
 from worker.context import current_context
 
 log = logging.getLogger(__name__)

@@ -23,24 +23,14 @@ from typing import Any
 import numpy as np
 import sqlalchemy as sa
 
-from backend.alarms import on_comparison_done, on_comparison_failed
+from backend.alarms.rules import on_comparison_done, on_comparison_failed
+from backend.core.context import ServiceContext
+from backend.core.storage import sha256_of
 from backend.models import Anomaly, Artefact, Comparison, Scan, Segment, utcnow
-from backend.storage import sha256_of
-from worker.context import WorkerContext
+from backend.services.chainage import file_to_tube_m
+from tubewatch.io.viewer import ViewerArtefact
 
 log = logging.getLogger(__name__)
-
-VIEWER_KEYS = (
-    "reference_points",  # (N, 3) float32, reference-local (segment) frame
-    "comparison_points",  # (M, 3) float32, the aligned comparison, same frame
-    "reference_deviation_m",  # (N,) float32, NaN without support
-    "comparison_deviation_m",  # (M,) float32
-    "reference_labels",  # (N,) int32 anomaly index or -1
-    "comparison_labels",  # (M,) int32
-    "origin",  # (3,) float64, where the local frame's zero lies
-    "T_reference_comparison",  # (4, 4) float64
-    "chainage_start_m",  # () float64, the segment's start in the tube
-)
 
 # Loading takes the first slice of progress, storing the last; the core's own fraction between.
 LOAD_END, PIPELINE_END = 0.05, 0.9
@@ -66,7 +56,7 @@ def owner_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def claim(ctx: WorkerContext, comparison_id: int, owner: str, *, force: bool = False) -> str:
+def claim(ctx: ServiceContext, comparison_id: int, owner: str, *, force: bool = False) -> str:
     """Take the job: ``"claimed"``, or the status that made another run own it."""
     now = utcnow()
     stale = now - timedelta(seconds=ctx.settings.stale_after_s)
@@ -105,7 +95,7 @@ def claim(ctx: WorkerContext, comparison_id: int, owner: str, *, force: bool = F
 class _Heartbeat:
     """Refreshes the job's heartbeat while it runs, so recovery knows its owner is alive."""
 
-    def __init__(self, ctx: WorkerContext, comparison_id: int, owner: str) -> None:
+    def __init__(self, ctx: ServiceContext, comparison_id: int, owner: str) -> None:
         self.ctx, self.comparison_id, self.owner = ctx, comparison_id, owner
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="job-heartbeat", daemon=True)
@@ -132,7 +122,7 @@ class _Heartbeat:
 
 
 def progress_writer(
-    ctx: WorkerContext, comparison_id: int, owner: str, min_interval_s: float = 0.5
+    ctx: ServiceContext, comparison_id: int, owner: str, min_interval_s: float = 0.5
 ) -> Callable[[float, str], None]:
     """An ``on_progress`` that updates the job row (throttled; stage changes always written)."""
     last_time = [0.0]
@@ -160,20 +150,7 @@ def progress_writer(
     return on_progress
 
 
-def tube_chainage(segment: Segment, reference_bbox_x: tuple[float, float], local_m: float) -> float:
-    """Tube chainage of a position whose chainage in the scan files' own x is ``local_m``.
-
-    Scans may come in tube coordinates (x is chainage: the reference's x-range lies within the
-    segment) or in segment coordinates (x starts at 0 at the segment's start): the segment's
-    ``chainage_start_m`` is added in the second case only.
-    """
-    centre = 0.5 * (reference_bbox_x[0] + reference_bbox_x[1])
-    if segment.chainage_start_m <= centre <= segment.chainage_end_m:
-        return local_m
-    return segment.chainage_start_m + local_m
-
-
-def _load_scan(ctx: WorkerContext, scan_id: int, path: str, sha256: str) -> Any:
+def _load_scan(ctx: ServiceContext, scan_id: int, path: str, sha256: str) -> Any:
     from tubewatch.io import read_point_cloud
 
     absolute = ctx.storage.absolute(path)
@@ -187,20 +164,17 @@ def _load_scan(ctx: WorkerContext, scan_id: int, path: str, sha256: str) -> Any:
     return read_point_cloud(absolute)
 
 
-def _write_viewer(path: Path, result: Any, chainage_start_m: float) -> None:
-    np.savez(
-        path,
-        reference_points=np.asarray(result.reference_points, dtype=np.float32),
-        comparison_points=np.asarray(result.aligned_comparison.points, dtype=np.float32),
-        reference_deviation_m=np.asarray(result.reference_deviation_m, dtype=np.float32),
-        comparison_deviation_m=np.asarray(result.comparison_deviation_m, dtype=np.float32),
-        reference_labels=np.asarray(result.reference_labels, dtype=np.int32),
-        comparison_labels=np.asarray(result.comparison_labels, dtype=np.int32),
-        origin=np.asarray(result.reference_origin, dtype=np.float64),
-        T_reference_comparison=np.asarray(
-            result.registration.T_reference_comparison, dtype=np.float64
-        ),
-        chainage_start_m=np.float64(chainage_start_m),
+def _viewer_artefact(result: Any, chainage_start_m: float) -> ViewerArtefact:
+    return ViewerArtefact(
+        reference_points=result.reference_points,
+        comparison_points=result.aligned_comparison.points,
+        reference_deviation_m=result.reference_deviation_m,
+        comparison_deviation_m=result.comparison_deviation_m,
+        reference_labels=result.reference_labels,
+        comparison_labels=result.comparison_labels,
+        origin=result.reference_origin,
+        T_reference_comparison=result.registration.T_reference_comparison,
+        chainage_start_m=chainage_start_m,
     )
 
 
@@ -221,7 +195,7 @@ def _finite_or_none(value: Any) -> Any:
     return value
 
 
-def run_comparison(ctx: WorkerContext, comparison_id: int, *, force: bool = False) -> Outcome:
+def run_comparison(ctx: ServiceContext, comparison_id: int, *, force: bool = False) -> Outcome:
     """Run one comparison job to done or failed (or skip it when another run owns it).
 
     Raises :class:`TransientError` when the database is unreachable; the job is then left
@@ -244,7 +218,7 @@ def run_comparison(ctx: WorkerContext, comparison_id: int, *, force: bool = Fals
         raise TransientError(f"comparison {comparison_id}: {exc}") from exc
 
 
-def _run_claimed(ctx: WorkerContext, comparison_id: int, owner: str) -> Outcome:
+def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome:
     from tubewatch.compare.pipeline import PipelineParams, compare
 
     with ctx.sessions() as session:
@@ -260,7 +234,11 @@ def _run_claimed(ctx: WorkerContext, comparison_id: int, owner: str) -> Outcome:
         params_json = dict(job.params)
         ref_file = (reference.id, reference.path, reference.sha256)
         cmp_file = (scan.id, scan.path, scan.sha256)
-        ref_x = (reference.bbox_min[0], reference.bbox_max[0])
+        to_tube_m = file_to_tube_m(
+            segment.chainage_start_m,
+            segment.chainage_end_m,
+            (reference.bbox_min[0], reference.bbox_max[0]),
+        )
         session.expunge(segment)
 
     on_progress = progress_writer(ctx, comparison_id, owner)
@@ -277,9 +255,8 @@ def _run_claimed(ctx: WorkerContext, comparison_id: int, owner: str) -> Outcome:
             on_progress=lambda f, s: on_progress(LOAD_END + (PIPELINE_END - LOAD_END) * f, s),
         )
         on_progress(PIPELINE_END, "store")
-        viewer = ctx.storage.write(
-            "artefacts", ".npz", lambda p: _write_viewer(p, result, segment.chainage_start_m)
-        )
+        artefact = _viewer_artefact(result, segment.chainage_start_m)
+        viewer = ctx.storage.write("artefacts", ".npz", artefact.write)
         tube_json = _finite_or_none(result.tube.to_json_dict())
         tube_file = ctx.storage.write("artefacts", ".json", lambda p: _write_json(p, tube_json))
     except TRANSIENT:
@@ -298,7 +275,7 @@ def _run_claimed(ctx: WorkerContext, comparison_id: int, owner: str) -> Outcome:
             bbox_min=[float(v) for v in a.bbox_min],
             bbox_max=[float(v) for v in a.bbox_max],
             local_chainage_m=float(a.chainage_m),
-            chainage_m=tube_chainage(segment, ref_x, float(a.chainage_m)),
+            chainage_m=to_tube_m + float(a.chainage_m),
             max_deviation_m=float(a.max_deviation_m),
             mean_deviation_m=float(a.mean_deviation_m),
             n_points=int(a.n_points),
@@ -374,7 +351,7 @@ def _reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}"[:4000]
 
 
-def _fail(ctx: WorkerContext, comparison_id: int, owner: str, reason: str) -> Outcome:
+def _fail(ctx: ServiceContext, comparison_id: int, owner: str, reason: str) -> Outcome:
     messages: list[int] = []
     with ctx.sessions.begin() as session:
         failed = session.execute(
@@ -387,7 +364,7 @@ def _fail(ctx: WorkerContext, comparison_id: int, owner: str, reason: str) -> Ou
     return Outcome("failed", reason, tuple(messages))
 
 
-def _release(ctx: WorkerContext, comparison_id: int, owner: str) -> None:
+def _release(ctx: ServiceContext, comparison_id: int, owner: str) -> None:
     """Best effort: put a job back to queued after a transient error (else it goes stale)."""
     try:
         with ctx.sessions.begin() as session:
@@ -400,7 +377,7 @@ def _release(ctx: WorkerContext, comparison_id: int, owner: str) -> None:
         log.warning("could not release comparison %s", comparison_id, exc_info=True)
 
 
-def mark_failed(ctx: WorkerContext, comparison_id: int, reason: str) -> None:
+def mark_failed(ctx: ServiceContext, comparison_id: int, reason: str) -> None:
     """Fail a job whatever its owner (after the last retry); best effort."""
     try:
         with ctx.sessions.begin() as session:

@@ -21,11 +21,9 @@ from datetime import datetime, timedelta
 
 import sqlalchemy as sa
 
-from backend.alarm_models import WebhookAttempt, WebhookEndpoint, WebhookMessage
-from backend.alarms import cancel_pending
-from backend.models import UTCDateTime, utcnow
-from backend.settings import Settings
-from backend.webhooks import (
+from backend.alarms.models import WebhookAttempt, WebhookEndpoint, WebhookMessage
+from backend.alarms.rules import cancel_pending
+from backend.alarms.webhooks import (
     DeliveryAttempt,
     DeliveryOutcome,
     RetryPolicy,
@@ -34,15 +32,18 @@ from backend.webhooks import (
     parse_allowed_hosts,
     should_give_up,
 )
-from backend.webhooks.ssrf import Resolver, system_resolver
+from backend.alarms.webhooks.ssrf import Resolver, system_resolver
+from backend.core.context import ServiceContext
+from backend.core.settings import Settings
+from backend.models import UTCDateTime, utcnow
 from worker.comparison import owner_name
-from worker.context import WorkerContext
 
 log = logging.getLogger(__name__)
 
 
 def retry_policy(settings: Settings) -> RetryPolicy:
-    """The default schedule of backend.webhooks.retry, with the base and attempts from settings."""
+    """The default schedule of ``backend.alarms.webhooks.retry``, with the base and attempts from
+    settings."""
     base = settings.webhook_retry_base_s
     return RetryPolicy(
         base_delay_s=base,
@@ -73,7 +74,7 @@ def _due(now: datetime) -> sa.ColumnElement[bool]:
     )
 
 
-def mark_dispatched(ctx: WorkerContext, ids: Iterable[int]) -> list[int]:
+def mark_dispatched(ctx: ServiceContext, ids: Iterable[int]) -> list[int]:
     """Stamp messages as sent to the queue now (the caller sends them); the ids stamped."""
     ids = list(ids)
     if not ids:
@@ -88,7 +89,7 @@ def mark_dispatched(ctx: WorkerContext, ids: Iterable[int]) -> list[int]:
     return ids
 
 
-def sweep(ctx: WorkerContext, send: Callable[[int], None], limit: int = 500) -> list[int]:
+def sweep(ctx: ServiceContext, send: Callable[[int], None], limit: int = 500) -> list[int]:
     """Send a task for each due message not sent since it became due (or sent a lease ago)."""
     now = utcnow()
     lease_ago = now - timedelta(seconds=ctx.settings.webhook_dispatch_lease_s)
@@ -116,7 +117,7 @@ def sweep(ctx: WorkerContext, send: Callable[[int], None], limit: int = 500) -> 
 
 
 def attempt(
-    ctx: WorkerContext, message_id: int, *, resolve: Resolver = system_resolver
+    ctx: ServiceContext, message_id: int, *, resolve: Resolver = system_resolver
 ) -> AttemptResult:
     """Claim a due message, make one attempt and record it (with what follows from it)."""
     settings = ctx.settings
@@ -164,7 +165,7 @@ def attempt(
 
 
 def _record(
-    ctx: WorkerContext, message_id: int, endpoint_id: int, owner: str, number: int,
+    ctx: ServiceContext, message_id: int, endpoint_id: int, owner: str, number: int,
     first_at: datetime, result: DeliveryAttempt,
 ) -> AttemptResult:  # fmt: skip
     policy = retry_policy(ctx.settings)
@@ -220,7 +221,7 @@ def _record(
 class Sweeper:
     """A thread of the worker's main process that runs ``sweep`` now and every interval."""
 
-    def __init__(self, ctx: WorkerContext, send: Callable[[int], None]) -> None:
+    def __init__(self, ctx: ServiceContext, send: Callable[[int], None]) -> None:
         self.ctx, self.send = ctx, send
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="tw-webhook-sweep", daemon=True)

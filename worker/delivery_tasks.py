@@ -7,7 +7,7 @@ from typing import Any
 
 from celery import signals
 
-from backend.alarms import DELIVER_TASK
+from backend.alarms.rules import DELIVER_TASK
 from worker.app import app, settings
 from worker.context import current_context
 from worker.delivery import Sweeper, attempt, mark_dispatched

@@ -16,14 +16,14 @@ from datetime import timedelta
 
 import sqlalchemy as sa
 
+from backend.core.context import ServiceContext
 from backend.models import Comparison, WorkerHeartbeat, utcnow
 from worker.comparison import MAX_ATTEMPTS
-from worker.context import WorkerContext
 
 log = logging.getLogger(__name__)
 
 
-def orphaned_jobs(ctx: WorkerContext, *, include_queued: bool) -> list[int]:
+def orphaned_jobs(ctx: ServiceContext, *, include_queued: bool) -> list[int]:
     """Put stale running jobs back to queued; the ids to re-send (stale, and queued if asked)."""
     stale = utcnow() - timedelta(seconds=ctx.settings.stale_after_s)
     is_stale = sa.and_(
@@ -55,7 +55,7 @@ def orphaned_jobs(ctx: WorkerContext, *, include_queued: bool) -> list[int]:
 
 
 def requeue_orphans(
-    ctx: WorkerContext, send: Callable[[int], None], *, include_queued: bool
+    ctx: ServiceContext, send: Callable[[int], None], *, include_queued: bool
 ) -> list[int]:
     ids = orphaned_jobs(ctx, include_queued=include_queued)
     for comparison_id in ids:
@@ -65,7 +65,7 @@ def requeue_orphans(
     return ids
 
 
-def beat(ctx: WorkerContext, hostname: str) -> None:
+def beat(ctx: ServiceContext, hostname: str) -> None:
     """Record that this worker is alive (health counts fresh rows)."""
     now = utcnow()
     with ctx.sessions.begin() as session:
@@ -84,7 +84,7 @@ def beat(ctx: WorkerContext, hostname: str) -> None:
             row.pid, row.last_seen_at = os.getpid(), now
 
 
-def prune_local_broker(ctx: WorkerContext, older_than_s: float = 86400.0) -> int:
+def prune_local_broker(ctx: ServiceContext, older_than_s: float = 86400.0) -> int:
     """Delete consumed messages from the SQLite broker (kombu never deletes its rows)."""
     import sqlite3
     from datetime import datetime
@@ -108,7 +108,7 @@ def prune_local_broker(ctx: WorkerContext, older_than_s: float = 86400.0) -> int
         connection.close()
 
 
-def forget(ctx: WorkerContext, hostname: str) -> None:
+def forget(ctx: ServiceContext, hostname: str) -> None:
     with ctx.sessions.begin() as session:
         session.execute(sa.delete(WorkerHeartbeat).where(WorkerHeartbeat.hostname == hostname))
 
@@ -116,7 +116,7 @@ def forget(ctx: WorkerContext, hostname: str) -> None:
 class Supervisor:
     """The worker main process's thread: heartbeat, and a sweep for stale jobs."""
 
-    def __init__(self, ctx: WorkerContext, hostname: str, send: Callable[[int], None]) -> None:
+    def __init__(self, ctx: ServiceContext, hostname: str, send: Callable[[int], None]) -> None:
         self.ctx, self.hostname, self.send = ctx, hostname, send
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="tw-supervisor", daemon=True)

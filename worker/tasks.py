@@ -6,7 +6,7 @@ import random
 
 from celery import Task
 
-from backend.broker import COMPARE_TASK
+from backend.core.broker import COMPARE_TASK
 from worker.app import app, settings
 from worker.comparison import TransientError, mark_failed, run_comparison
 from worker.context import current_context

@@ -12,7 +12,7 @@ from collections.abc import Iterator
 import pytest
 from fastapi.testclient import TestClient
 
-from backend.main import create_app
+from backend.api.app import create_app
 from tests.backend.stack import MODES, Stack, make_stack
 
 

@@ -26,8 +26,8 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.engine import make_url
 
-from backend.db import make_engine, make_sessionmaker, migrate
-from backend.settings import Settings
+from backend.core.db import make_engine, make_sessionmaker, migrate
+from backend.core.settings import Settings
 from tubewatch.io import write_point_cloud
 from tubewatch.scan.types import PointCloud
 

@@ -8,7 +8,7 @@ import sys
 import pytest
 from fastapi.testclient import TestClient
 
-from backend.auth import hash_token
+from backend.core.security import hash_token
 from backend.models import ApiToken
 from tests.backend.scenes import tube_scan
 from tests.backend.stack import ROOT, Stack, auth, cloud_bytes, make_segment, upload

@@ -12,8 +12,8 @@ from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from fastapi.testclient import TestClient
 
-from backend.db import UnmigratedDatabaseError, downgrade, migrate
-from backend.main import create_app
+from backend.api.app import create_app
+from backend.core.db import UnmigratedDatabaseError, downgrade, migrate
 from backend.models import Base
 from tests.backend.stack import MODES, ROOT, make_stack
 
@@ -79,8 +79,8 @@ def test_a_later_migration_can_chain_after_the_service_tables() -> None:
     """Later helpers add tables in their own migrations: the head chain starts at 0001."""
     from alembic.script import ScriptDirectory
 
-    from backend.db import alembic_config
-    from backend.settings import Settings
+    from backend.core.db import alembic_config
+    from backend.core.settings import Settings
 
     script = ScriptDirectory.from_config(alembic_config(Settings(database_url=None)))
     revisions = {r.revision: r for r in script.walk_revisions()}

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from backend.settings import Settings
-from backend.storage import Storage, sha256_of
+from backend.core.settings import Settings
+from backend.core.storage import Storage, sha256_of
 
 
 def test_example_passwords_are_refused_outside_development() -> None:

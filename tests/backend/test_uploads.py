@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
+from backend.core.storage import Storage
 from backend.models import Comparison, Scan
-from backend.storage import Storage
 from tests.backend.scenes import tube_scan
 from tests.backend.stack import Stack, auth, cloud_bytes, make_segment, upload
 

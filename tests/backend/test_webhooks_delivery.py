@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from backend.webhooks import (
+from backend.alarms.webhooks import (
     DeliveryOutcome,
     WebhookVerificationError,
     deliver,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from backend.webhooks import DeliveryOutcome, deliver, generate_secret, new_message_id, sign
+from backend.alarms.webhooks import DeliveryOutcome, deliver, generate_secret, new_message_id, sign
 from tests.backend.test_webhooks_delivery import DATA, Received, Receiver
 
 README = Path(__file__).resolve().parents[2] / "README.md"

@@ -8,14 +8,14 @@ from datetime import UTC, datetime, timedelta
 
 import pytest
 
-from backend.webhooks import (
+from backend.alarms.webhooks import (
     DEFAULT_RETRY_POLICY,
     RetryPolicy,
     next_attempt_delay_s,
     parse_retry_after,
     should_give_up,
 )
-from backend.webhooks.retry import backoff_ceiling_s
+from backend.alarms.webhooks.retry import backoff_ceiling_s
 
 HOUR_S = 3600.0
 T0 = datetime(2026, 3, 1, 12, tzinfo=UTC)

@@ -10,14 +10,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from backend.webhooks import (
+from backend.alarms.webhooks import (
     WebhookVerificationError,
     generate_secret,
     new_message_id,
     sign,
     verify,
 )
-from backend.webhooks.signing import secret_key
+from backend.alarms.webhooks.signing import secret_key
 
 # The vector the Standard Webhooks reference libraries test against: a signature computed by
 # someone else's implementation, so a receiver's stock library will accept ours.

@@ -11,7 +11,12 @@ import socket
 
 import pytest
 
-from backend.webhooks import UnsafeWebhookURL, address_refusal, check_url, parse_allowed_hosts
+from backend.alarms.webhooks import (
+    UnsafeWebhookURL,
+    address_refusal,
+    check_url,
+    parse_allowed_hosts,
+)
 
 
 def resolver_to(*addresses: str):  # type: ignore[no-untyped-def]

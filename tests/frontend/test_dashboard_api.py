@@ -11,8 +11,8 @@ import httpx
 import numpy as np
 import pytest
 
-from backend.reports import CSV_COLUMNS
-from backend.routes.dashboard import _signature
+from backend.core.security import ticket_signature
+from backend.services.reports import CSV_COLUMNS
 from tests.backend.stack import auth, npz_arrays
 from tests.frontend.conftest import Served
 
@@ -36,7 +36,7 @@ def _session(served: Served, ticket: str | None, **headers: str) -> httpx.Respon
 def _signed(served: Served, comparison_id: int, expires: int, token_id: int) -> str:
     key = (served.stack.data_dir / "secrets" / "viewer-link.key").read_text().strip().encode()
     payload = f"v1.{comparison_id}.{expires}.{token_id}"
-    return f"{payload}.{_signature(key, payload)}"
+    return f"{payload}.{ticket_signature(key, payload)}"
 
 
 def test_viewer_links_need_an_operator(served: Served) -> None:

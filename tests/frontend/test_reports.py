@@ -9,15 +9,16 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.reports import (
+from backend.schemas import AnomalyPublic, ComparisonPublic, SegmentPublic
+from backend.services.chainage import file_to_tube_m
+from backend.services.reports import (
     CSV_COLUMNS,
     ReportContext,
     anomalies_csv,
     comparison_pdf,
     deviation_profile,
-    file_to_tube_m,
 )
-from backend.schemas import AnomalyPublic, ComparisonPublic, SegmentPublic
+from tubewatch.io.viewer import ViewerArtefact
 
 NOW = datetime(2026, 3, 1, 12, 0, tzinfo=UTC)
 
@@ -75,14 +76,17 @@ def _npz(path: Path, seed: int = 0) -> Path:
     ref_dev = rng.normal(0, 0.01, n).astype(np.float32)
     cmp_dev = rng.normal(0, 0.01, m).astype(np.float32)
     ref_dev[::7] = np.nan
-    np.savez(
-        path,
+    ViewerArtefact(
         reference_points=ref,
         comparison_points=cmp,
         reference_deviation_m=ref_dev,
         comparison_deviation_m=cmp_dev,
+        reference_labels=np.full(n, -1),
+        comparison_labels=np.full(m, -1),
         origin=np.array([500.0, 0.0, 0.0]),
-    )
+        T_reference_comparison=np.eye(4),
+        chainage_start_m=500.0,
+    ).write(path)
     return path
 
 
@@ -99,7 +103,9 @@ def _plain(x: np.ndarray, dev: np.ndarray, edges: np.ndarray) -> tuple[list, lis
 
 def test_deviation_profile_matches_a_plain_loop(tmp_path: Path) -> None:
     path = _npz(tmp_path / "viewer.npz")
-    profile = deviation_profile(path, "sha-a", file_to_tube=0.0, threshold_m=0.02, bin_m=0.5)
+    profile = deviation_profile(
+        path, "sha-a", file_to_tube=0.0, threshold_m=0.02, bin_m=0.5, comparison_id=1
+    )
     with np.load(path) as npz:
         cmp, ref = npz["comparison_points"], npz["reference_points"]
         cmp_dev, ref_dev = npz["comparison_deviation_m"], npz["reference_deviation_m"]
@@ -156,7 +162,7 @@ def test_pdf_report_is_a_pdf(tmp_path: Path) -> None:
         segment=segment,
         comparison=comparison,
         anomalies=[_anomaly(0), _anomaly(1, kind="missing")],
-        profile=deviation_profile(path, "sha-b", 0.0, 0.02),
+        profile=deviation_profile(path, "sha-b", 0.0, 0.02, comparison_id=7),
         tube_profile={
             "chainage_m": [500.5, 501.5, None, 503.5],
             "diameter_m": [3.5, 3.501, None, 3.499],

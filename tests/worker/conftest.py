@@ -11,7 +11,7 @@ from collections.abc import Iterator
 import pytest
 from fastapi.testclient import TestClient
 
-from backend.main import create_app
+from backend.api.app import create_app
 from tests.backend.stack import MODES, Stack, WorkerProcess, make_stack, start_worker
 
 

@@ -20,11 +20,11 @@ import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
-from backend.alarm_models import WebhookMessage
-from backend.alarms import Thresholds, anomaly_level
-from backend.main import create_app
+from backend.alarms.models import WebhookMessage
+from backend.alarms.rules import Thresholds, anomaly_level
+from backend.alarms.webhooks import generate_secret, verify
+from backend.api.app import create_app
 from backend.models import Anomaly
-from backend.webhooks import generate_secret, verify
 from tests.backend.receiver import Hit, Receiver, with_webhook_settings
 from tests.backend.scenes import tube_scan
 from tests.backend.stack import (
@@ -337,12 +337,12 @@ def test_a_worker_killed_during_delivery_delivers_after_restart(
 
 def test_the_outbox_row_is_in_the_alarm_transaction(hstack: Stack, tmp_path: Path) -> None:
     """A rolled-back result leaves neither alarm nor outbox row (same transaction)."""
-    from backend.alarm_models import Alarm, WebhookEndpoint
-    from backend.alarms import on_comparison_done
+    from backend.alarms.models import Alarm, WebhookEndpoint
+    from backend.alarms.rules import on_comparison_done
+    from backend.core.context import ServiceContext
     from backend.models import Comparison
-    from worker.context import WorkerContext
 
-    ctx = WorkerContext.create(hstack.settings)
+    ctx = ServiceContext.create(hstack.settings)
     try:
         with ctx.sessions() as session:
             active = sa.select(Alarm.segment_id).where(Alarm.status == "active")

@@ -12,9 +12,10 @@ import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
-from backend.broker import make_celery, send_comparison
+from backend.core.broker import make_celery, send_comparison
+from backend.core.context import ServiceContext
+from backend.core.storage import Storage
 from backend.models import Anomaly, Comparison, Scan, utcnow
-from backend.storage import Storage
 from tests.backend.scenes import OBSTACLE, tube_scan
 from tests.backend.stack import (
     Stack,
@@ -27,8 +28,8 @@ from tests.backend.stack import (
     upload,
     wait_for_comparison,
 )
-from worker.comparison import VIEWER_KEYS, progress_writer, run_comparison
-from worker.context import WorkerContext
+from tubewatch.io.viewer import VIEWER_KEYS
+from worker.comparison import progress_writer, run_comparison
 
 REFERENCE = cloud_bytes(tube_scan(seed=1))
 CHANGED = cloud_bytes(tube_scan(seed=2, changed=True, offset_m=(0.02, 0.01, -0.005)))
@@ -244,7 +245,7 @@ def test_a_task_run_twice_leaves_one_set_of_anomalies(
     assert _anomaly_rows(stack, job["id"]) == before
     # Forced re-runs in this process (as after a crash between storing and acking) replace
     # the set instead of adding to it.
-    ctx = WorkerContext.create(stack.settings)
+    ctx = ServiceContext.create(stack.settings)
     try:
         for _ in range(2):
             assert run_comparison(ctx, job["id"], force=True).status == "done"
@@ -269,7 +270,7 @@ def test_two_deliveries_at_once_run_the_job_once(
 
 def test_progress_is_written_to_the_job_row(stack: Stack, changed_job: tuple[dict, dict]) -> None:
     _, job = changed_job
-    ctx = WorkerContext.create(stack.settings)
+    ctx = ServiceContext.create(stack.settings)
     try:
         with ctx.sessions.begin() as s:
             s.execute(sa.update(Comparison).where(Comparison.id == job["id"]).values(owner="me:1"))
@@ -296,7 +297,7 @@ def _orphan(stack: Stack, client: TestClient, tokens: dict[str, str], status: st
     seg = make_segment(client, tokens["admin"])
     ref = upload(client, tokens["mover"], seg["id"], REFERENCE, kind="reference").json()
     cmp_ = upload(client, tokens["mover"], seg["id"], CHANGED, kind=None, extra={})
-    ctx = WorkerContext.create(stack.settings)
+    ctx = ServiceContext.create(stack.settings)
     try:
         with ctx.sessions.begin() as s:
             # The auto-queued job was sent; make one the broker never heard of.
@@ -383,7 +384,7 @@ def test_consumed_messages_are_pruned_from_the_local_broker(
 
     from worker.recovery import prune_local_broker
 
-    ctx = WorkerContext.create(stack.settings)
+    ctx = ServiceContext.create(stack.settings)
     try:
         if stack.mode != "embedded":
             assert prune_local_broker(ctx) == 0  # Redis deletes what it delivers

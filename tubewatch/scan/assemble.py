@@ -25,21 +25,21 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic import BaseModel, Field, model_validator
 
-from tubewatch.scan.types import Odometry, PointCloud, ProgressFn, ScanLine, no_progress
+from tubewatch.scan.types import (
+    Odometry,
+    PointCloud,
+    ProgressFn,
+    RigidMatrix4,
+    ScanLine,
+    no_progress,
+)
 
 logger = logging.getLogger(__name__)
 
 _CHUNK = 1 << 17
 """Beams placed per chunk."""
-
-Matrix4 = tuple[
-    tuple[float, float, float, float],
-    tuple[float, float, float, float],
-    tuple[float, float, float, float],
-    tuple[float, float, float, float],
-]
 
 
 def rpy_to_matrix(roll_rad: float, pitch_rad: float, yaw_rad: float) -> NDArray[np.float64]:
@@ -65,22 +65,7 @@ class MountParams(BaseModel, frozen=True):
 
     translation_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    matrix: Matrix4 | None = None
-
-    @field_validator("matrix")
-    @classmethod
-    def _rigid(cls, value: Matrix4 | None) -> Matrix4 | None:
-        if value is None:
-            return value
-        T = np.asarray(value, dtype=np.float64)
-        if not np.all(np.isfinite(T)):
-            raise ValueError("mount matrix has non-finite entries")
-        if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-            raise ValueError(f"mount matrix last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-        R = T[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-            raise ValueError("mount matrix rotation is not proper (orthonormal with det +1)")
-        return value
+    matrix: RigidMatrix4 | None = None
 
     def as_matrix(self) -> NDArray[np.float64]:
         """T_body_sensor: (4, 4) float64 homogeneous transform, sensor -> mover body."""
@@ -283,13 +268,15 @@ def _flatten(lines: Sequence[ScanLine], first_index: int, params: AssembleParams
     )
 
 
-def _check_odometry(
-    timestamps_s: NDArray[np.float64],
-    chainage_m: NDArray[np.float64],
-    attitude_wxyz: NDArray[np.float64] | None,
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
-    ts = np.asarray(timestamps_s, dtype=np.float64)
-    ch = np.asarray(chainage_m, dtype=np.float64)
+def check_odometry(odometry: Odometry, *, unit_tolerance: float | None = None) -> Odometry:
+    """The odometry checked, as float64 arrays, wherever it enters (assembly, the mover client).
+
+    Timestamps (M,) and chainage (M,) finite, M >= 1, time increasing strictly; attitude (M, 4)
+    or None. Attitudes are normalised; with ``unit_tolerance`` they are kept as given and one
+    farther than that from unit norm is refused (the stream protocol sends unit quaternions).
+    """
+    ts = np.asarray(odometry.timestamps_s, dtype=np.float64)
+    ch = np.asarray(odometry.chainage_m, dtype=np.float64)
     if ts.ndim != 1 or len(ts) == 0:
         raise ValueError(f"odometry timestamps_s must be non-empty and 1-D, got shape {ts.shape}")
     if ch.shape != ts.shape:
@@ -300,18 +287,30 @@ def _check_odometry(
     if np.any(steps <= 0.0):
         i = int(np.argmax(steps <= 0.0)) + 1
         raise ValueError(
-            f"odometry timestamps must increase strictly: sample {i} (t={ts[i]!r} s) is not after "
+            f"odometry time does not increase: sample {i} (t={ts[i]!r} s) is not after "
             f"sample {i - 1} (t={ts[i - 1]!r} s)"
         )
-    if attitude_wxyz is None:
-        return ts, ch, None
-    q = np.asarray(attitude_wxyz, dtype=np.float64)
+    if odometry.attitude_wxyz is None:
+        return Odometry(ts, ch, None)
+    q = np.asarray(odometry.attitude_wxyz, dtype=np.float64)
     if q.shape != (len(ts), 4):
         raise ValueError(f"odometry attitude_wxyz must have shape ({len(ts)}, 4), got {q.shape}")
     norm = np.linalg.norm(q, axis=1)
     if not np.all(np.isfinite(norm)) or np.any(norm < 1e-6):
         raise ValueError("odometry attitude_wxyz holds NaN, inf or zero quaternions")
-    return ts, ch, q / norm[:, None]
+    if unit_tolerance is None:
+        return Odometry(ts, ch, q / norm[:, None])
+    if np.any(np.abs(norm - 1.0) > unit_tolerance):
+        i = int(np.argmax(np.abs(norm - 1.0) > unit_tolerance))
+        raise ValueError(f"odometry attitude {i} is not a unit quaternion (norm {norm[i]:.6f})")
+    return Odometry(ts, ch, q)
+
+
+def _odometry_arrays(
+    odometry: Odometry,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
+    odo = check_odometry(odometry)
+    return odo.timestamps_s, odo.chainage_m, odo.attitude_wxyz
 
 
 def _classify(
@@ -458,7 +457,7 @@ def assemble_with_stats(
 ) -> AssembleResult:
     """:func:`assemble`, also returning how many beams were dropped and why."""
     on_progress(0.0, "assemble")
-    odo = _check_odometry(odometry.timestamps_s, odometry.chainage_m, odometry.attitude_wxyz)
+    odo = _odometry_arrays(odometry)
     origin = float(math.floor(odo[1][0])) if chainage_origin_m is None else chainage_origin_m
     if not math.isfinite(origin):
         raise ValueError(f"chainage_origin_m must be finite, got {origin}")
@@ -592,10 +591,12 @@ class StreamAssembler:
         batch: list[ScanLine] = []
         while self._pending and (final or self._pending[0][1] <= t_end):
             batch.append(self._pending.popleft()[0])
-        odo = _check_odometry(
-            np.asarray(self._ts),
-            np.asarray(self._ch),
-            np.asarray(self._q) if self._has_attitude else None,
+        odo = _odometry_arrays(
+            Odometry(
+                np.asarray(self._ts),
+                np.asarray(self._ch),
+                np.asarray(self._q) if self._has_attitude else None,
+            )
         )
         beams = _flatten(batch, self._next_line, self.params)
         result = _place(beams, odo, self.params, origin, len(batch))

@@ -23,7 +23,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from tubewatch.scan.assemble import Matrix4, MountParams
+from tubewatch.scan.assemble import MountParams
+from tubewatch.scan.types import RigidMatrix4
 
 GeometrySource = Literal["given", "viewpoint", "estimated"]
 
@@ -47,7 +48,7 @@ class SensorSpec(BaseModel):
     rotation_hz: float | None = Field(None, gt=0.0, le=1000.0)
     pulse_rate_hz: float | None = Field(None, gt=0.0, le=1e8)
     range_sigma_m: float | None = Field(None, ge=0.0, le=1.0)
-    T_body_sensor: Matrix4 | None = None
+    T_body_sensor: RigidMatrix4 | None = None
 
     @model_validator(mode="after")
     def _axis(self) -> SensorSpec:
@@ -61,7 +62,7 @@ class SensorSpec(BaseModel):
                     "metres are expected"
                 )
         if self.T_body_sensor is not None:
-            # The validators of MountParams check that the matrix is rigid.
+            # The field's type has checked that the matrix is rigid.
             t = MountParams(matrix=self.T_body_sensor).as_matrix()[:3, 3]
             if self.axis_yz_m is None:
                 object.__setattr__(self, "axis_yz_m", (float(t[1]), float(t[2])))

@@ -15,20 +15,25 @@ Pure: bytes and numpy arrays in, typed frames out. No network code lives here.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
 import struct
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from tubewatch.scan.assemble import AssembleParams, MountParams
-from tubewatch.scan.types import ScanLine
+from tubewatch.scan.assemble import AssembleParams, MountParams, check_odometry
+from tubewatch.scan.types import IDENTITY_4X4, Odometry, RigidMatrix4, ScanLine
+
+if TYPE_CHECKING:
+    from tubewatch.io.rosbag import RosbagRun
 
 MAGIC = b"TWSP"
 VERSION = 1
@@ -118,13 +123,8 @@ class ProtocolError(ValueError):
 # --- the run header ------------------------------------------------------------------------
 
 
-_RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
-_IDENTITY_4x4 = (
-    (1.0, 0.0, 0.0, 0.0),
-    (0.0, 1.0, 0.0, 0.0),
-    (0.0, 0.0, 1.0, 0.0),
-    (0.0, 0.0, 0.0, 1.0),
-)
+RUN_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+"""A run id: safe as a file name (the server keeps a folder per run)."""
 
 
 class SensorModel(BaseModel):
@@ -164,34 +164,18 @@ class RunHeader(BaseModel):
     tube_id: str = Field(min_length=1, max_length=128)
     direction: Literal[1, -1]
     sensor: SensorModel = SensorModel()
-    T_body_sensor: tuple[
-        tuple[float, float, float, float],
-        tuple[float, float, float, float],
-        tuple[float, float, float, float],
-        tuple[float, float, float, float],
-    ] = _IDENTITY_4x4
+    T_body_sensor: RigidMatrix4 = IDENTITY_4X4
     start_chainage_m: float
     source: str = Field("", max_length=256)  # free text, e.g. "simulate" or a bag's name
 
     @field_validator("run_id")
     @classmethod
     def _run_id_safe(cls, value: str) -> str:
-        if not _RUN_ID.match(value):
+        if not RUN_ID_PATTERN.match(value):
             raise ValueError(
                 f"run_id {value!r} must be 1-64 characters of A-Z a-z 0-9 _ . - "
                 "starting with a letter or digit"
             )
-        return value
-
-    @field_validator("T_body_sensor")
-    @classmethod
-    def _rigid(cls, value: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
-        T = np.asarray(value, dtype=np.float64)
-        if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-            raise ValueError(f"last row must be 0 0 0 1, got {T[3].tolist()}")
-        R = T[:3, :3]
-        if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-            raise ValueError("rotation part is not a proper rotation (orthonormal, det +1)")
         return value
 
     def mount_matrix(self) -> NDArray[np.float64]:
@@ -694,3 +678,132 @@ class StreamValidator:
                 f"{what} time {verb} at #{frame.sequence}: {time_s!r} s after {last_s!r} s",
             )
         return time_s
+
+
+# --- a run's data frames, as the mover numbers them -----------------------------------------
+
+
+class RunPlan:
+    """A run's data frames in timestamp order; frame k (0-based) has sequence k + 1.
+
+    Frames are encoded only when first sent, so a long run is never held encoded twice.
+    At equal timestamps odometry goes first, so a line never waits for its pose. Everything is
+    checked here, before a connection is opened, so a run never fails half-way for its data.
+    """
+
+    def __init__(self, lines: Sequence[ScanLine], odometry: Odometry) -> None:
+        if len(odometry.timestamps_s) == 0 or len(lines) == 0:
+            raise ValueError(
+                f"a run needs scan lines and odometry, got {len(lines)} lines and "
+                f"{len(odometry.timestamps_s)} odometry samples"
+            )
+        odometry = check_odometry(odometry, unit_tolerance=_QUATERNION_NORM_TOLERANCE)
+        t_odo = odometry.timestamps_s
+        t_lines = np.array([line.timestamp_s for line in lines], dtype=np.float64)
+        if not np.isfinite(t_lines).all():
+            raise ValueError("a scan line has a NaN or inf timestamp")
+        if len(t_lines) > 1 and (np.diff(t_lines) < 0).any():
+            i = int(np.flatnonzero(np.diff(t_lines) < 0)[0]) + 1
+            raise ValueError(f"scan line time goes backwards at line {i}")
+        for i, line in enumerate(lines):
+            try:
+                # Encoding checks every field (about 3 us a line); better now than mid-run.
+                encode_scan_line(1, line, max_beams=DEFAULT_MAX_BEAMS)
+            except ProtocolError as err:
+                raise ValueError(f"scan line {i} cannot be sent: {err.message}") from None
+        self.lines = lines
+        self.odometry = odometry
+        times = np.concatenate([t_odo, t_lines])
+        kinds = np.concatenate([np.zeros(len(t_odo), np.int8), np.ones(len(t_lines), np.int8)])
+        index = np.concatenate([np.arange(len(t_odo)), np.arange(len(t_lines))])
+        order = np.lexsort((kinds, times))
+        self.times_s = times[order]
+        self._kinds = kinds[order]
+        self._index = index[order]
+        self.end_sequence = len(order) + 1
+
+    def encode(self, sequence: int) -> bytes:
+        """The frame with this sequence number (END_OF_RUN for the last)."""
+        if sequence == self.end_sequence:
+            return encode_end_of_run(sequence)
+        k = sequence - 1
+        i = int(self._index[k])
+        if self._kinds[k] == 0:
+            attitude = (
+                None if self.odometry.attitude_wxyz is None else self.odometry.attitude_wxyz[i]
+            )
+            return encode_odometry(
+                sequence,
+                float(self.odometry.timestamps_s[i]),
+                float(self.odometry.chainage_m[i]),
+                attitude,
+            )
+        return encode_scan_line(sequence, self.lines[i], max_beams=DEFAULT_MAX_BEAMS)
+
+    def time_of(self, sequence: int) -> float:
+        """The timestamp a frame is due at (END_OF_RUN: the last frame's)."""
+        if len(self.times_s) == 0:
+            return 0.0
+        return float(self.times_s[min(sequence, self.end_sequence - 1) - 1])
+
+
+def encode_run(lines: Sequence[ScanLine], odometry: Odometry) -> Iterator[bytes]:
+    """Every data frame of a run as :func:`stream_run` numbers them: 1, 2, ..., END_OF_RUN."""
+    plan = RunPlan(lines, odometry)
+    for sequence in range(1, plan.end_sequence + 1):
+        yield plan.encode(sequence)
+
+
+# --- the header of a ROS bag's run ------------------------------------------------------------
+
+
+def header_for_rosbag(
+    run: RosbagRun, *, tube_id: str, run_id: str | None = None, source: str = ""
+) -> RunHeader:
+    """A run header describing a :class:`tubewatch.io.rosbag.RosbagRun`.
+
+    The sensor model is estimated from the scans: rotation from the median line period,
+    pulse rate from the median time_increment (or, without one, from the angle increment
+    and rotation, assuming beams fire evenly around the circle), field of view from the
+    beams. Without a /tf_static mount the sensor frame is the body frame. The default
+    run id is derived from the data, so replaying the same bag again resumes, never
+    duplicates.
+    """
+    lines = run.lines
+    if not lines:
+        raise ValueError("the bag holds no scan lines")
+    times = np.array([line.timestamp_s for line in lines])
+    period = float(np.median(np.diff(times))) if len(times) > 1 else 0.05
+    rotation_hz = 1.0 / period if period > 0 else 20.0
+    increments = [line.time_increment_s for line in lines if line.time_increment_s]
+    angle_step = abs(float(np.median([line.angle_increment_rad for line in lines])))
+    if increments:
+        pulse_rate_hz = 1.0 / float(np.median(increments))
+    elif angle_step > 0:
+        pulse_rate_hz = rotation_hz * 2.0 * math.pi / angle_step
+    else:
+        pulse_rate_hz = SensorModel().pulse_rate_hz
+    n_beams = max(len(line.ranges_m) for line in lines)
+    fov_rad = min(2.0 * math.pi, max(angle_step * max(n_beams - 1, 1), 1e-6))
+    chainage = run.odometry.chainage_m
+    direction = 1 if chainage[-1] >= chainage[0] else -1
+    if run_id is None:
+        key = f"{tube_id}|{len(lines)}|{times[0]!r}|{times[-1]!r}|{len(chainage)}|{chainage[0]!r}"
+        run_id = "bag-" + hashlib.sha256(key.encode()).hexdigest()[:20]
+    mount = run.T_body_sensor if run.T_body_sensor is not None else np.eye(4)
+    return RunHeader(
+        run_id=run_id,
+        tube_id=tube_id,
+        direction=direction,
+        sensor=SensorModel(
+            model=f"ros:{run.scan_topic}",
+            rotation_hz=min(rotation_hz, 1000.0),
+            pulse_rate_hz=pulse_rate_hz,
+            fov_rad=fov_rad,
+            min_range_m=run.min_range_m,
+            max_range_m=run.max_range_m,
+        ),
+        T_body_sensor=tuple(tuple(float(v) for v in row) for row in mount),
+        start_chainage_m=float(chainage[0]),
+        source=source[:256],
+    )

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import AfterValidator
 
 ProgressFn = Callable[[float, str], None]
 """``on_progress(fraction, stage)``: fraction in [0, 1], stage a short name."""
@@ -19,6 +21,39 @@ ProgressFn = Callable[[float, str], None]
 
 def no_progress(fraction: float, stage: str) -> None:
     """The do-nothing progress callback (tests and library callers pass nothing)."""
+
+
+Matrix4 = tuple[
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+]
+"""A 4x4 homogeneous transform, row-major (nested lists in JSON)."""
+
+IDENTITY_4X4: Matrix4 = (
+    (1.0, 0.0, 0.0, 0.0),
+    (0.0, 1.0, 0.0, 0.0),
+    (0.0, 0.0, 1.0, 0.0),
+    (0.0, 0.0, 0.0, 1.0),
+)
+
+
+def check_rigid(value: Matrix4) -> Matrix4:
+    """``value`` when it is a rigid transform (finite, last row 0 0 0 1, proper rotation)."""
+    T = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(T)):
+        raise ValueError("the 4x4 matrix has non-finite entries")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise ValueError(f"the 4x4 matrix's last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError("the 4x4 matrix's rotation is not proper (orthonormal with det +1)")
+    return value
+
+
+RigidMatrix4 = Annotated[Matrix4, AfterValidator(check_rigid)]
+"""A :data:`Matrix4` that pydantic checks with :func:`check_rigid` (mounts, run headers)."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,1 @@
+"""Alarms: rules per tube, alarms raised and cleared by comparisons, and their webhooks."""

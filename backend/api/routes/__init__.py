@@ -1,0 +1,24 @@
+"""The HTTP API, version 1, under /api/v1: one module of thin routes per resource."""
+
+from fastapi import APIRouter
+
+from backend.api.routes import (
+    alarms,
+    anomalies,
+    comparisons,
+    health,
+    reports,
+    scans,
+    segments,
+    stream,
+    tokens,
+    tubes,
+    viewer,
+    webhooks,
+)
+
+api_router = APIRouter(prefix="/api/v1")
+for module in (health, tokens, tubes, segments, scans, comparisons, anomalies):
+    api_router.include_router(module.router)
+for module in (viewer, reports, stream, alarms, webhooks):
+    api_router.include_router(module.router)

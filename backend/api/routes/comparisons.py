@@ -1,0 +1,54 @@
+"""A comparison job: status and progress, its anomalies and its artefacts for the viewer."""
+
+import sqlalchemy as sa
+from fastapi import APIRouter
+from fastapi.responses import FileResponse
+
+from backend.api.deps import ContextDep, Limit, OperatorUser, SessionDep, Skip
+from backend.core.db import get_or_404, page
+from backend.models import Anomaly, Comparison
+from backend.schemas import AnomaliesPublic, AnomalyPublic, ComparisonPublic
+from backend.services.comparisons import artefact_of, comparison_public, stored_path
+
+router = APIRouter(prefix="/comparisons", tags=["comparisons"])
+
+
+@router.get("/{comparison_id}", response_model=ComparisonPublic)
+def read(session: SessionDep, _: OperatorUser, comparison_id: int) -> ComparisonPublic:
+    return comparison_public(session, get_or_404(session, Comparison, comparison_id))
+
+
+@router.get("/{comparison_id}/anomalies", response_model=AnomaliesPublic)
+def anomalies(
+    session: SessionDep, _: OperatorUser, comparison_id: int, skip: Skip = 0, limit: Limit = 1000
+) -> AnomaliesPublic:
+    get_or_404(session, Comparison, comparison_id)
+    query = sa.select(Anomaly).where(Anomaly.comparison_id == comparison_id).order_by(Anomaly.index)
+    rows, count = page(session, query, skip, limit)
+    return AnomaliesPublic(data=[AnomalyPublic.model_validate(a) for a in rows], count=count)
+
+
+@router.get("/{comparison_id}/artefacts/{name}", response_class=FileResponse)
+def artefact(
+    ctx: ContextDep, session: SessionDep, _: OperatorUser, comparison_id: int, name: str
+) -> FileResponse:
+    """A stored artefact: ``viewer`` (NPZ for the 3D viewer) or ``aligned`` (the aligned scan)."""
+    found = artefact_of(session, get_or_404(session, Comparison, comparison_id), name)
+    return FileResponse(
+        stored_path(ctx, found.path, f"artefact {name!r} of comparison {comparison_id}"),
+        media_type=found.media_type,
+        filename=f"comparison-{comparison_id}-{name}{found.path[found.path.rfind('.') :]}",
+        headers={"X-Content-SHA256": found.sha256},
+    )
+
+
+@router.get("/{comparison_id}/viewer.npz", response_class=FileResponse)
+def viewer(
+    ctx: ContextDep, session: SessionDep, user: OperatorUser, comparison_id: int
+) -> FileResponse:
+    """The viewer's NPZ: reference_points, comparison_points (aligned), deviations, labels.
+
+    Arrays are float32 in the segment's local frame (the reference scan's), see
+    ``worker.comparison.VIEWER_KEYS``.
+    """
+    return artefact(ctx, session, user, comparison_id, "viewer")

@@ -1,0 +1,31 @@
+"""One scan and its file."""
+
+from fastapi import APIRouter
+from fastapi.responses import FileResponse
+
+from backend.api.deps import ContextDep, OperatorUser, SessionDep
+from backend.core.db import get_or_404
+from backend.models import Scan, Segment
+from backend.schemas import ScanPublic
+from backend.services.comparisons import stored_path
+from backend.services.scans import scan_public
+
+router = APIRouter(prefix="/scans", tags=["scans"])
+
+
+@router.get("/{scan_id}", response_model=ScanPublic)
+def read(session: SessionDep, _: OperatorUser, scan_id: int) -> ScanPublic:
+    scan = get_or_404(session, Scan, scan_id)
+    return scan_public(scan, get_or_404(session, Segment, scan.segment_id))
+
+
+@router.get("/{scan_id}/file", response_class=FileResponse)
+def download(ctx: ContextDep, session: SessionDep, _: OperatorUser, scan_id: int) -> FileResponse:
+    """The uploaded file as stored (its sha256 is the scan's)."""
+    scan = get_or_404(session, Scan, scan_id)
+    return FileResponse(
+        stored_path(ctx, scan.path, f"scan {scan.id}"),
+        media_type="application/octet-stream",
+        filename=f"scan-{scan.id}.{scan.format}",
+        headers={"X-Content-SHA256": scan.sha256},
+    )

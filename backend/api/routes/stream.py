@@ -1,0 +1,302 @@
+"""The mover's stream (WebSocket), whole-bag uploads, and runs for the dashboard.
+
+``/stream/mover``: docs/stream-protocol.md; the durability design is in
+``backend.services.stream``.
+``POST /tubes/{id}/runs``: a ROS bag replayed through the same journal, assembly and segmenting
+path, in a background thread of this API process (the answer is 202 with the run id; progress
+is ``GET /runs/{run_id}``). If the process stops mid-replay, posting the same bag again resumes
+the run: its id is derived from the data.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import threading
+import time
+from typing import Any
+
+from fastapi import APIRouter, Request, WebSocket
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+from starlette.websockets import WebSocketDisconnect
+
+from backend.api.deps import ContextDep, MoverUser, OperatorUser, RunsDep, SessionDep
+from backend.core.context import ServiceContext
+from backend.core.db import get_or_404
+from backend.core.errors import ServiceError
+from backend.core.security import allows, authenticate
+from backend.models import Tube
+from backend.services.stream import (
+    ACK_EVERY_FRAMES,
+    BAG_SUFFIXES,
+    RunIngest,
+    RunRegistry,
+    StreamRefusedError,
+    list_run_states,
+    read_bag,
+    read_state,
+    record_error,
+    replay_bag,
+    run_summary,
+)
+from backend.services.uploads import receive_upload
+from tubewatch.scan.protocol import (
+    EndOfRunFrame,
+    ErrorCode,
+    Frame,
+    ProtocolError,
+    RunHeaderFrame,
+    StreamValidator,
+    decode_frame,
+    encode_ack,
+    encode_error,
+    encode_resume,
+)
+
+log = logging.getLogger(__name__)
+router = APIRouter(tags=["stream"])
+
+ACK_EVERY_BYTES = 8 * 1024 * 1024
+ACK_EVERY_S = 0.5
+"""A batch is journalled and acknowledged at whichever of these limits comes first."""
+HEADER_TIMEOUT_S = 30.0
+
+
+def _mover_token_id(ctx: ServiceContext, authorization: str | None) -> int:
+    scheme, _, secret = (authorization or "").partition(" ")
+    if scheme.lower() != "bearer" or not secret.strip():
+        raise StreamRefusedError(ErrorCode.UNAUTHORIZED, "missing bearer token")
+    with ctx.sessions() as session:
+        token = authenticate(session, secret.strip())
+        if token is None:
+            raise StreamRefusedError(ErrorCode.UNAUTHORIZED, "invalid or revoked token")
+        if not allows(token.role, ("mover",)):
+            raise StreamRefusedError(
+                ErrorCode.WRONG_ROLE, f"streaming needs the mover role; the token is {token.role}"
+            )
+        return token.id
+
+
+class _Batch:
+    """Frames received and checked but not yet journalled."""
+
+    def __init__(self) -> None:
+        self.raw: list[bytes] = []
+        self.frames: list[Frame] = []
+        self.bytes = 0
+        self.started = 0.0
+
+    def add(self, raw: bytes, frame: Frame) -> None:
+        if not self.raw:
+            self.started = time.monotonic()
+        self.raw.append(raw)
+        self.frames.append(frame)
+        self.bytes += len(raw)
+
+    def full(self) -> bool:
+        return len(self.raw) >= ACK_EVERY_FRAMES or self.bytes >= ACK_EVERY_BYTES
+
+
+class _Committer:
+    """Journals and processes one batch in a thread while the next one is being received."""
+
+    def __init__(self, websocket: WebSocket, run: RunIngest, runs: RunRegistry) -> None:
+        self.websocket = websocket
+        self.run = run
+        self.runs = runs
+        self.task: asyncio.Task[None] | None = None
+        self.failed = False
+
+    async def submit(self, batch: _Batch, validator: StreamValidator, *, ack: bool) -> None:
+        await self.drain()  # one batch in flight at a time, so the journal stays in order
+        if not batch.raw:
+            return
+        raw, frames, after = batch.raw, batch.frames, validator.state
+        batch.__init__()
+        self.task = asyncio.create_task(self._commit(raw, frames, after, ack))
+
+    async def _commit(self, raw: list[bytes], frames: list[Frame], after: Any, ack: bool) -> None:
+        await asyncio.to_thread(self.run.commit, raw, frames, after)
+        if ack:
+            with contextlib.suppress(Exception):  # a dead link: the receive side notices
+                await self.websocket.send_bytes(encode_ack(self.run.last_stored_sequence))
+
+    async def drain(self) -> None:
+        task, self.task = self.task, None
+        if task is not None:
+            try:
+                await task
+            except BaseException:
+                self.failed = True
+                # Rebuilt from the journal by the next connection.
+                self.runs.forget(self.run.ctx, self.run.header.run_id)
+                raise
+
+
+@router.websocket("/stream/mover")
+async def mover_stream(websocket: WebSocket) -> None:
+    """One connection of a mover run: RUN_HEADER, RESUME, data frames and ACKs."""
+    ctx: ServiceContext = websocket.app.state.ctx
+    runs: RunRegistry = websocket.app.state.runs
+    await websocket.accept()
+    run: RunIngest | None = None
+    try:
+        token_id = await run_in_threadpool(
+            _mover_token_id, ctx, websocket.headers.get("authorization")
+        )
+        first = await asyncio.wait_for(websocket.receive_bytes(), HEADER_TIMEOUT_S)
+        opening = decode_frame(first)
+        if not isinstance(opening, RunHeaderFrame):
+            raise ProtocolError(
+                ErrorCode.OUT_OF_ORDER, f"{type(opening).__name__} before the RUN_HEADER"
+            )
+        header = opening.header
+        with contextlib.ExitStack() as held:
+            await asyncio.to_thread(held.enter_context, runs.lock(ctx, header.run_id))
+            runs.connected.add(header.run_id)
+            held.callback(runs.connected.discard, header.run_id)
+            run = await asyncio.to_thread(runs.open, ctx, header, token_id)
+            try:
+                await _serve_run(websocket, run, runs)
+            finally:
+                # No store may outlive the lock: another process could take the run over.
+                with contextlib.suppress(Exception):
+                    await asyncio.to_thread(run.wait_for_stores)
+    except (StreamRefusedError, ProtocolError) as err:
+        refusal = err
+        if isinstance(err, ProtocolError):
+            refusal = StreamRefusedError(err.code, err.message)
+        if not refusal.retryable:
+            record_error(run, refusal)
+        await _refuse(websocket, refusal)
+    except (WebSocketDisconnect, TimeoutError):
+        pass  # the mover reconnects and resumes; what was journalled stays
+    except Exception:
+        log.exception("stream of run %s failed", run.header.run_id if run else "?")
+        if run is not None:
+            runs.forget(ctx, run.header.run_id)  # rebuilt from the journal next time
+        await _refuse(
+            websocket,
+            StreamRefusedError(ErrorCode.SERVER_ERROR, "the server failed; resume", retryable=True),
+        )
+
+
+async def _serve_run(websocket: WebSocket, run: RunIngest, runs: RunRegistry) -> None:
+    validator = run.new_connection_validator()
+    await websocket.send_bytes(encode_resume(run.last_stored_sequence))
+    if run.ended:
+        return
+    batch = _Batch()
+    committer = _Committer(websocket, run, runs)
+    try:
+        while True:
+            timeout = None
+            if batch.raw:
+                timeout = max(0.0, ACK_EVERY_S - (time.monotonic() - batch.started))
+            try:
+                message = await asyncio.wait_for(websocket.receive(), timeout)
+            except TimeoutError:
+                await committer.submit(batch, validator, ack=True)
+                continue
+            if message["type"] == "websocket.disconnect":
+                await committer.submit(batch, validator, ack=False)
+                await committer.drain()  # durable now: the RESUME will say so
+                return
+            data = message.get("bytes")
+            if data is None:
+                raise ProtocolError(ErrorCode.BAD_MAGIC, "a text message; frames are binary")
+            frame = decode_frame(data)
+            if not validator.check(frame):
+                continue  # a duplicate from a resend
+            batch.add(data, frame)
+            ended = isinstance(frame, EndOfRunFrame)
+            if ended or batch.full():
+                await committer.submit(batch, validator, ack=True)
+            if ended:
+                await committer.drain()
+                runs.forget(run.ctx, run.header.run_id)
+                with contextlib.suppress(TimeoutError, WebSocketDisconnect):
+                    await asyncio.wait_for(websocket.receive(), 5.0)  # the mover's close
+                return
+    except ProtocolError:
+        # What arrived before the bad frame is kept, and said to be kept.
+        if not committer.failed:
+            await committer.submit(batch, validator, ack=False)
+            await committer.drain()
+            with contextlib.suppress(Exception):
+                await websocket.send_bytes(encode_ack(run.last_stored_sequence))
+        raise
+
+
+async def _refuse(websocket: WebSocket, err: StreamRefusedError) -> None:
+    with contextlib.suppress(Exception):
+        await websocket.send_bytes(encode_error(err.code, err.message, retryable=err.retryable))
+        await websocket.close(code=4000 + int(err.code), reason=err.code.name)
+
+
+# --- a whole bag over REST -------------------------------------------------------------
+
+
+@router.post("/tubes/{tube_id}/runs", status_code=202)
+async def upload_bag(
+    request: Request,
+    ctx: ContextDep,
+    runs: RunsDep,
+    session: SessionDep,
+    token: MoverUser,
+    tube_id: int,
+) -> JSONResponse:
+    """Replay a ROS bag (multipart ``file``: ROS1 .bag, ROS2 .mcap or .db3) into the tube."""
+    get_or_404(session, Tube, tube_id)
+    token_id = token.id
+    session.close()  # the upload may take long; hold no connection meanwhile
+    upload = await receive_upload(
+        request, ctx.storage, max_file_bytes=ctx.settings.max_upload_bytes
+    )
+    assert upload.temp_path is not None
+    try:
+        suffix = upload.temp_path.suffix
+        if suffix not in BAG_SUFFIXES:
+            raise ServiceError(
+                422,
+                f"unknown bag format {suffix or 'without extension'!r} in {upload.filename!r}: "
+                f"expected one of {', '.join(BAG_SUFFIXES)}",
+            )
+        stored = ctx.storage.put(upload.temp_path, "bags", suffix, upload.sha256)
+    finally:
+        upload.temp_path.unlink(missing_ok=True)
+    bag, header = await run_in_threadpool(
+        read_bag, ctx.storage.absolute(stored.path), tube_id, upload.filename
+    )
+    runs.connected.add(header.run_id)
+    threading.Thread(
+        target=replay_bag, args=(ctx, runs, bag, header, token_id), daemon=True, name="bag-replay"
+    ).start()
+    return JSONResponse(
+        {"run_id": header.run_id, "bag_sha256": stored.sha256, "status": "replaying"},
+        status_code=202,
+        headers={"Location": f"/api/v1/runs/{header.run_id}"},
+    )
+
+
+# --- runs ------------------------------------------------------------------------------
+
+
+@router.get("/runs")
+def list_runs(ctx: ContextDep, runs: RunsDep, _: OperatorUser) -> dict[str, Any]:
+    """Every mover run this deployment has seen, newest first."""
+    data = [run_summary(ctx, s, s["run_id"] in runs.connected) for s in list_run_states(ctx)]
+    return {"data": data, "count": len(data)}
+
+
+@router.get("/runs/{run_id}")
+def read_run(ctx: ContextDep, runs: RunsDep, _: OperatorUser, run_id: str) -> dict[str, Any]:
+    try:
+        state = read_state(ctx, run_id)
+    except ValueError:
+        state = None
+    if state is None:
+        raise ServiceError(404, f"run {run_id!r} does not exist")
+    return run_summary(ctx, state, run_id in runs.connected)

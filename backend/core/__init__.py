@@ -1,0 +1,1 @@
+"""The core of the service: settings, database, file store, broker, security and its one error."""

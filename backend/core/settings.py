@@ -1,0 +1,141 @@
+"""Deployment settings: one env-driven object for the API, the worker and the CLI.
+
+Embedded default (no DATABASE_URL, no REDIS_URL): SQLite, a SQLite-backed Celery broker and the
+stored files all live under ``data_dir``. Set DATABASE_URL (PostgreSQL) and REDIS_URL for the
+distributed mode, where any number of API and worker processes share one database, one broker
+and one data directory.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import AliasChoices, Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+from sqlalchemy.engine import make_url
+
+# Passwords that ship in examples (docker-compose.yml defaults); refused outside development.
+KNOWN_DEFAULT_SECRETS = frozenset({"changethis", "postgres", "password", "tubewatch"})
+
+
+class Settings(BaseSettings):
+    """Everything that differs between one deployment and another (env prefix TUBEWATCH_)."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="TUBEWATCH_", populate_by_name=True, extra="ignore"
+    )
+
+    environment: Literal["development", "staging", "production"] = "development"
+    data_dir: Path = Path("data")
+    database_url: str | None = Field(
+        default=None, validation_alias=AliasChoices("TUBEWATCH_DATABASE_URL", "DATABASE_URL")
+    )
+    redis_url: str | None = Field(
+        default=None, validation_alias=AliasChoices("TUBEWATCH_REDIS_URL", "REDIS_URL")
+    )
+    broker_url: str | None = None
+    """Overrides the broker derived from REDIS_URL / the data directory."""
+    queue_name: str = "tubewatch"
+    redis_key_prefix: str = ""
+    """Prefix for every broker key in Redis, so several deployments can share one server."""
+
+    auto_migrate: bool = False
+    """Run ``alembic upgrade head`` at start-up instead of refusing an unmigrated database."""
+    max_upload_bytes: int = 512 * 1024 * 1024
+    upload_chunk_bytes: int = 1024 * 1024
+    auto_compare: bool = True
+    """Queue a comparison by itself when a comparison scan reaches a segment with a reference."""
+    default_threshold_m: float = 0.02
+
+    task_time_limit_s: int = 3 * 3600
+    """Hard limit of one comparison; the Redis visibility timeout is set above it."""
+    task_max_retries: int = 5
+    task_retry_backoff_s: float = 2.0
+    heartbeat_interval_s: float = 5.0
+    stale_after_s: float = 60.0
+    """A running job whose heartbeat is older than this has no live owner and is re-queued."""
+    recovery_interval_s: float = 60.0
+    broker_polling_interval_s: float = 0.1
+    """Polling of the local SQLite broker (Redis needs none)."""
+
+    public_url: str = "http://localhost:8000"
+    """Base URL people reach the API and dashboard at (links in webhook payloads)."""
+    webhook_allowed_hosts: str = ""
+    """Comma-separated host names or addresses that may receive webhooks although private or
+    loopback (the SSRF guard refuses those otherwise)."""
+    webhook_timeout_s: float = 10.0
+    """Bound on one delivery attempt (resolve, connect, send, read)."""
+    webhook_retry_base_s: float = 60.0
+    """First retry wait; later ones grow 3x, capped at 6 h, half jittered (webhooks.retry)."""
+    webhook_max_attempts: int = 10
+    webhook_sweep_interval_s: float = 5.0
+    """How often a worker looks for due webhook messages (retries, lost tasks)."""
+    webhook_dispatch_lease_s: float = 60.0
+    """A message sent to the queue but not attempted within this is sent again."""
+
+    viewer_url: str | None = None
+    """Public base URL of ``tubewatch viewer``; default: the API's host name, port 8080."""
+    viewer_secret: str | None = Field(default=None, min_length=32)
+    """HMAC key of viewer links; default: generated once into the data directory."""
+    viewer_link_ttl_s: int = Field(default=600, ge=10, le=24 * 3600)
+    """How long a viewer link opens its comparison."""
+
+    @model_validator(mode="after")
+    def _refuse_default_secrets(self) -> Settings:
+        if self.environment == "development":
+            return self
+        for name in ("database_url", "redis_url", "broker_url"):
+            value = getattr(self, name)
+            if not value or "://" not in value:
+                continue
+            password = make_url(value.removeprefix("sqla+")).password
+            if password is not None and str(password) in KNOWN_DEFAULT_SECRETS:
+                raise ValueError(
+                    f"{name} uses the example password {str(password)!r}; "
+                    f"set a real secret for the {self.environment} environment"
+                )
+        return self
+
+    @property
+    def data_path(self) -> Path:
+        return self.data_dir.expanduser().resolve()
+
+    @property
+    def embedded(self) -> bool:
+        """True when the database is the SQLite file under the data directory."""
+        return not self.database_url
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        if self.database_url:
+            url = self.database_url
+            # Plain postgresql:// would pick psycopg2, which is not installed; psycopg 3 is.
+            if url.startswith("postgresql://") or url.startswith("postgres://"):
+                url = "postgresql+psycopg://" + url.split("://", 1)[1]
+            return url
+        return f"sqlite:///{self.data_path / 'tubewatch.sqlite'}"
+
+    @property
+    def celery_broker_url(self) -> str:
+        if self.broker_url:
+            return self.broker_url
+        if self.redis_url:
+            return self.redis_url
+        return f"sqla+sqlite:///{self.data_path / 'broker.sqlite'}"
+
+    @property
+    def uses_redis(self) -> bool:
+        return self.celery_broker_url.startswith(("redis://", "rediss://", "redis+socket://"))
+
+    @property
+    def redis_visibility_timeout_s(self) -> int:
+        """Above the longest task, so Redis never hands a running job to a second worker."""
+        return int(self.task_time_limit_s * 1.5) + 600
+
+
+@lru_cache
+def get_settings() -> Settings:
+    """The process-wide settings, read once from the environment."""
+    return Settings()
