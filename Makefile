@@ -20,7 +20,7 @@ demo: venv
 lint: venv
 	$(BIN)/ruff check $(LINT_DIRS)
 	$(BIN)/ruff format --check $(LINT_DIRS)
-	$(BIN)/mypy tubewatch
+	$(BIN)/mypy tubewatch backend worker frontend apps
 
 format: venv
 	$(BIN)/ruff format $(LINT_DIRS)

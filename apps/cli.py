@@ -13,12 +13,18 @@ import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+from tubewatch.scan.types import ProgressFn
+
+if TYPE_CHECKING:  # imported where used, so the commands start fast
+    from tubewatch.compare.pipeline import ComparisonResult, PipelineParams
 
 SERVICE_COMMANDS = {"serve", "token", "worker", "migrate"}
 
 
 @contextmanager
-def progress_bar(desc: str, enabled: bool = True) -> Iterator:
+def progress_bar(desc: str, enabled: bool = True) -> Iterator[ProgressFn]:
     """A tqdm bar driven by ``on_progress(fraction, stage)`` callbacks (to stderr)."""
     from tqdm import tqdm
 
@@ -54,7 +60,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def _pipeline_params(args: argparse.Namespace):  # noqa: ANN202
+def _pipeline_params(args: argparse.Namespace) -> PipelineParams:
     from tubewatch.compare.pipeline import PipelineParams
     from tubewatch.compare.tube import EnvelopeParams
 
@@ -95,7 +101,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def format_summary(result) -> str:  # noqa: ANN001
+def format_summary(result: ComparisonResult) -> str:
     reg = result.registration
     t = reg.T_reference_comparison[:3, 3]
     lines = [

@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -56,7 +57,8 @@ def _check(response: httpx.Response, expected: int) -> dict[str, Any]:
             f"{response.request.method} {response.request.url} answered {response.status_code}: "
             f"{response.text[:500]}"
         )
-    return response.json()
+    body: dict[str, Any] = response.json()
+    return body
 
 
 def stop_server(pid: int, timeout_s: float = 30.0) -> None:
@@ -91,7 +93,11 @@ def run_demo(
     reference, comparison: point-cloud files to upload (default: a simulated pair).
     keep_running: leave the server running (its pid is returned as ``server_pid``).
     """
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+
+    def say(*parts: object) -> None:
+        if not quiet:
+            print(*parts, flush=True)
+
     data_dir = Path(data_dir).expanduser().resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
     if reference is None or comparison is None:
@@ -142,7 +148,12 @@ def run_demo(
 
 
 def _exercise(
-    base: str, admin: str, reference: Path, comparison: Path, timeout_s: float, say: Any
+    base: str,
+    admin: str,
+    reference: Path,
+    comparison: Path,
+    timeout_s: float,
+    say: Callable[..., None],
 ) -> dict[str, Any]:
     from tubewatch.io import describe
 

@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from tubewatch.simulate import (
     Change,
@@ -75,7 +76,7 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def params_from_args(args: argparse.Namespace) -> SimulationParams:
-    scene_kw: dict = {"kind": args.scene, "chainage_m": args.chainage}
+    scene_kw: dict[str, Any] = {"kind": args.scene, "chainage_m": args.chainage}
     if args.length is not None:
         scene_kw["length_m"] = args.length
     fov = args.fov if args.fov is not None else (360.0 if args.scene == "tube" else 180.0)

@@ -48,7 +48,8 @@ class ViewerApi:
         if r.status_code in (401, 403, 404, 409):
             raise TicketRefusedError(_detail(r))
         r.raise_for_status()
-        return r.json()
+        session: dict[str, Any] = r.json()
+        return session
 
     def load(self, ticket: str) -> ViewerData:
         """Session and artefact; the artefact comes from the cache when its hash is known."""

@@ -118,7 +118,7 @@ class Gate:
         protocols = [browser.subprotocol] if browser.subprotocol else None
         async with connect(
             f"ws://127.0.0.1:{self.upstream_port}{path}",
-            subprotocols=protocols,  # type: ignore[arg-type]
+            subprotocols=protocols,
             max_size=None,
             compression=None,
             open_timeout=10,

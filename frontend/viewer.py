@@ -19,7 +19,7 @@ import logging
 import os
 import signal
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import httpx
@@ -80,7 +80,8 @@ def _request_path(server: viser.ViserServer, client_id: int) -> str | None:
     """
     try:
         connection = server._websock_server._live_connections[client_id]  # noqa: SLF001
-        return str(connection.request.path)
+        request = connection.request
+        return None if request is None else str(request.path)
     except (AttributeError, KeyError):
         return None
 
@@ -199,7 +200,7 @@ class ClientView:
                 count = len(self.layers[name].points) if name in self.layers else None
                 label = name if count is None else f"{name} ({count:,} points)"
                 box = gui.add_checkbox(label, initial_value=True)
-                box.on_update(lambda event, n=name: self._set_visible(n, event.target.value))
+                box.on_update(self._visibility_toggle(name))
         with gui.add_folder("Colouring"):
             threshold_mm = float(np.clip(1000 * self.session["comparison"]["threshold_m"], 1, 100))
             self.mode = gui.add_dropdown(
@@ -216,7 +217,7 @@ class ClientView:
                 gui.add_markdown("none")
             for i, a in enumerate(self.anomalies):
                 button = gui.add_button(anomaly_label(a))
-                button.on_click(lambda _, i=i: self.fly_to(i))
+                button.on_click(self._flight_to(i))
             overview = gui.add_button("whole segment, from inside")
             overview.on_click(lambda _: self.fly(*camera_for_overview(self.lo, self.hi)))
             above = gui.add_button("whole segment, from above")
@@ -226,6 +227,14 @@ class ClientView:
             f"{drawn:,} of {self.total_points:,} points drawn (full resolution around anomalies); "
             "segment-local coordinates, float32."
         )
+
+    def _visibility_toggle(self, name: str) -> Callable[[Any], None]:
+        """The checkbox callback that shows or hides the layer ``name``."""
+        return lambda event: self._set_visible(name, bool(event.target.value))
+
+    def _flight_to(self, i: int) -> Callable[[Any], None]:
+        """The button callback that flies to anomaly ``i``."""
+        return lambda _: self.fly_to(i)
 
     def _set_visible(self, name: str, visible: bool) -> None:
         for handle in self.labels if name == "labels" else [self.handles[name]]:

@@ -137,7 +137,7 @@ def attempt(
             )
             .execution_options(synchronize_session=False)
         )
-        if claimed.rowcount != 1:
+        if claimed.rowcount != 1:  # type: ignore[attr-defined]
             return AttemptResult("skipped")
         message = session.get(WebhookMessage, message_id)
         assert message is not None
@@ -204,7 +204,7 @@ def _record(
             .values(**values)
             .execution_options(synchronize_session=False)
         )
-        if mine.rowcount != 1:
+        if mine.rowcount != 1:  # type: ignore[attr-defined]
             log.warning("webhook message %s: lock lost before recording", message_id)
         if outcome is DeliveryOutcome.DISABLED:
             # 410 Gone: the receiver wants no more; nothing else is sent to it.

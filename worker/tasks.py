@@ -17,7 +17,7 @@ __all__ = ["compare_scans", "deliver_webhook"]
 
 def retry_delay_s(retries: int) -> float:
     """Exponential backoff with jitter, capped at five minutes."""
-    base = settings.task_retry_backoff_s * (2**retries)
+    base = settings.task_retry_backoff_s * 2.0**retries
     return min(base, 300.0) * random.uniform(0.75, 1.25)
 
 

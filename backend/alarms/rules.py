@@ -97,7 +97,9 @@ def anomaly_summary(anomaly: Anomaly) -> dict[str, Any]:
     }
 
 
-def _event_data(session: Session, segment: Segment, alarm: Alarm, public_url: str) -> dict:
+def _event_data(
+    session: Session, segment: Segment, alarm: Alarm, public_url: str
+) -> dict[str, Any]:
     tube = session.get(Tube, segment.tube_id)
     return {
         "tube": tube.name if tube else str(segment.tube_id),

@@ -113,7 +113,8 @@ def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
 def read_state(ctx: ServiceContext, run_id: str) -> dict[str, Any] | None:
     try:
         path = run_dir(ctx, run_id) / "state.json"
-        return json.loads(path.read_text(encoding="utf-8"))
+        state: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+        return state
     except (ValueError, FileNotFoundError):
         return None
 

@@ -13,7 +13,7 @@ import json
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, cast
+from typing import IO, TYPE_CHECKING
 
 from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
@@ -201,8 +201,9 @@ def parse_scan_form(fields: dict[str, str]) -> ScanMeta:
     unknown = set(fields) - set(SCAN_FORM_FIELDS)
     if unknown:
         raise ServiceError(422, f"unknown form fields: {', '.join(sorted(unknown))}")
-    kind = fields.get("kind", "auto").strip().lower() or "auto"
-    if kind not in UPLOAD_KINDS:
+    given = fields.get("kind", "auto").strip().lower() or "auto"
+    kind = next((k for k in UPLOAD_KINDS if k == given), None)
+    if kind is None:
         raise ServiceError(
             422, f"wrong kind {fields['kind']!r}: expected reference, comparison or auto"
         )
@@ -228,9 +229,7 @@ def parse_scan_form(fields: dict[str, str]) -> ScanMeta:
         if not isinstance(parsed, dict):
             raise ServiceError(422, "sensor must be a JSON object")
         sensor = parsed
-    return ScanMeta(
-        kind=cast(UploadKind, kind), mover_run_id=run_id, captured_at=captured_at, sensor=sensor
-    )
+    return ScanMeta(kind=kind, mover_run_id=run_id, captured_at=captured_at, sensor=sensor)
 
 
 def ingest_upload(

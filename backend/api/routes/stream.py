@@ -83,6 +83,9 @@ class _Batch:
     """Frames received and checked but not yet journalled."""
 
     def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
         self.raw: list[bytes] = []
         self.frames: list[Frame] = []
         self.bytes = 0
@@ -114,7 +117,7 @@ class _Committer:
         if not batch.raw:
             return
         raw, frames, after = batch.raw, batch.frames, validator.state
-        batch.__init__()
+        batch.clear()
         self.task = asyncio.create_task(self._commit(raw, frames, after, ack))
 
     async def _commit(self, raw: list[bytes], frames: list[Frame], after: Any, ack: bool) -> None:
@@ -165,9 +168,11 @@ async def mover_stream(websocket: WebSocket) -> None:
                 with contextlib.suppress(Exception):
                     await asyncio.to_thread(run.wait_for_stores)
     except (StreamRefusedError, ProtocolError) as err:
-        refusal = err
-        if isinstance(err, ProtocolError):
-            refusal = StreamRefusedError(err.code, err.message)
+        refusal = (
+            err
+            if isinstance(err, StreamRefusedError)
+            else StreamRefusedError(err.code, err.message)
+        )
         if not refusal.retryable:
             record_error(run, refusal)
         await _refuse(websocket, refusal)
