@@ -117,6 +117,20 @@ class Segment(Base):
     reference_scan: Mapped[Scan | None] = relationship(foreign_keys=[reference_scan_id])
 
 
+class Mover(Base):
+    """A rail mover and its scanner as its calibration states it (``sensor``: a SensorSpec)."""
+
+    __tablename__ = "movers"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(sa.String(200), unique=True)
+    description: Mapped[str] = mapped_column(sa.Text, default="")
+    sensor: Mapped[dict[str, Any]] = mapped_column(JSONType)
+    """``tubewatch.scan.geometry.SensorSpec`` as JSON."""
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
 class Scan(Base):
     """One uploaded point-cloud file of a segment (content-addressed on disk)."""
 
@@ -141,6 +155,12 @@ class Scan(Base):
     bbox_max: Mapped[list[float]] = mapped_column(JSONType)
     sensor: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
     mover_run_id: Mapped[str | None] = mapped_column(sa.String(200), index=True)
+    mover_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("movers.id", ondelete="SET NULL"), index=True
+    )
+    geometry: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
+    """The scanner's geometry (``ScannerGeometry`` as JSON: source ``given`` from a mover record,
+    a run header or a bag, ``viewpoint`` from the file), or None: the core estimates it."""
     captured_at: Mapped[datetime | None]
     uploaded_at: Mapped[datetime] = mapped_column(default=utcnow)
     uploaded_by_token_id: Mapped[int | None] = mapped_column(
@@ -168,6 +188,9 @@ class Comparison(Base):
     registration: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
     timings_s: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
     tube_summary: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
+    geometry: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
+    """What the worker gave the core for each scan and what the core says it used
+    (``ComparisonGeometryPublic``)."""
     error: Mapped[str | None] = mapped_column(sa.Text)
     trigger: Mapped[str] = mapped_column(sa.String(16), default="api")
     attempts: Mapped[int] = mapped_column(sa.Integer, default=0)

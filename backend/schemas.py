@@ -11,6 +11,8 @@ from typing import Any, Literal
 
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 
+from tubewatch.scan.geometry import ScannerGeometry, SensorSpec
+
 Role = Literal["mover", "operator", "admin"]
 ScanKind = Literal["reference", "comparison"]
 JobStatus = Literal["queued", "running", "done", "failed"]
@@ -120,6 +122,43 @@ class TubeInfoPublic(BaseModel):
     )
 
 
+# --- movers -----------------------------------------------------------------------------
+
+
+class MoverCreate(BaseModel):
+    """A rail mover and its scanner: ``sensor`` needs ``axis_yz_m`` (or ``T_body_sensor``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=200)
+    description: str = Field(default="", max_length=10_000)
+    sensor: SensorSpec
+
+
+class MoverUpdate(BaseModel):
+    """Fields to change; ``sensor`` replaces the whole sensor (scans keep what they stored)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str | None = Field(default=None, min_length=1, max_length=200)
+    description: str | None = Field(default=None, max_length=10_000)
+    sensor: SensorSpec | None = None
+
+
+class MoverPublic(_Public):
+    id: int
+    name: str
+    description: str
+    sensor: SensorSpec
+    created_at: datetime
+    updated_at: datetime
+
+
+class MoversPublic(BaseModel):
+    data: list[MoverPublic]
+    count: int
+
+
 # --- scans ------------------------------------------------------------------------------
 
 
@@ -138,6 +177,12 @@ class ScanPublic(_Public):
     bbox_max: list[float]
     sensor: dict[str, Any]
     mover_run_id: str | None
+    mover_id: int | None = None
+    geometry: ScannerGeometry | None = Field(
+        default=None,
+        description="The scanner's geometry stored with the scan: source given (a mover record, "
+        "a run header, a bag's TF) or viewpoint (the file's); null: the core estimates it.",
+    )
     captured_at: datetime | None
     uploaded_at: datetime
     is_reference: bool = False
@@ -162,6 +207,21 @@ class ComparisonCreate(BaseModel):
     )
 
 
+class ComparisonGeometryPublic(BaseModel):
+    """The scanner geometry of each scan of a comparison."""
+
+    reference: ScannerGeometry | None = Field(
+        description="What the worker gave the core for the reference scan: its stored geometry "
+        "when given; null: the core used the file's VIEWPOINT or estimated it."
+    )
+    comparison: ScannerGeometry | None = Field(description="The same for the comparison scan.")
+    used: dict[str, Any] | None = Field(
+        default=None,
+        description="The core's own account of the geometry it used (its result's geometry), "
+        "where the core reports one.",
+    )
+
+
 class ComparisonPublic(_Public):
     id: int
     segment_id: int
@@ -175,6 +235,7 @@ class ComparisonPublic(_Public):
     registration: dict[str, Any] | None
     timings_s: dict[str, Any] | None
     tube: dict[str, Any] | None = None
+    geometry: ComparisonGeometryPublic | None = None
     error: str | None
     trigger: str
     attempts: int

@@ -29,6 +29,7 @@ from backend.core.storage import sha256_of
 from backend.models import Anomaly, Artefact, Comparison, Scan, Segment, utcnow
 from backend.services.chainage import file_to_tube_m
 from tubewatch.io.viewer import ViewerArtefact
+from tubewatch.scan.geometry import ScannerGeometry
 
 log = logging.getLogger(__name__)
 
@@ -164,6 +165,17 @@ def _load_scan(ctx: ServiceContext, scan_id: int, path: str, sha256: str) -> Any
     return read_point_cloud(absolute)
 
 
+def _given(stored: dict[str, Any] | None) -> ScannerGeometry | None:
+    """A scan's stored geometry when a mover, a run header or a bag gave it."""
+    if stored is None or stored.get("source") != "given":
+        return None
+    return ScannerGeometry.model_validate(stored)
+
+
+def _dumped(geometry: ScannerGeometry | None) -> dict[str, Any] | None:
+    return None if geometry is None else geometry.model_dump(mode="json")
+
+
 def _viewer_artefact(result: Any, chainage_start_m: float) -> ViewerArtefact:
     return ViewerArtefact(
         reference_points=result.reference_points,
@@ -234,6 +246,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
         params_json = dict(job.params)
         ref_file = (reference.id, reference.path, reference.sha256)
         cmp_file = (scan.id, scan.path, scan.sha256)
+        ref_geometry, cmp_geometry = _given(reference.geometry), _given(scan.geometry)
         to_tube_m = file_to_tube_m(
             segment.chainage_start_m,
             segment.chainage_end_m,
@@ -248,10 +261,14 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
         ref_cloud = _load_scan(ctx, *ref_file)
         cmp_cloud = _load_scan(ctx, *cmp_file)
         on_progress(LOAD_END, "register")
+        # Each scan's own geometry (the scans may come from different movers); None lets the
+        # core take the file's VIEWPOINT or estimate it.
         result = compare(
             ref_cloud,
             cmp_cloud,
             params,
+            reference_geometry=ref_geometry,
+            comparison_geometry=cmp_geometry,
             on_progress=lambda f, s: on_progress(LOAD_END + (PIPELINE_END - LOAD_END) * f, s),
         )
         on_progress(PIPELINE_END, "store")
@@ -321,6 +338,11 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
                 registration=_finite_or_none(result.registration.to_json_dict()),
                 timings_s=_finite_or_none(dict(result.timings_s)),
                 tube_summary=tube_json["summary"],
+                geometry={
+                    "reference": _dumped(ref_geometry),
+                    "comparison": _dumped(cmp_geometry),
+                    "used": _finite_or_none(result.to_json_dict().get("geometry")),
+                },
                 finished_at=utcnow(),
                 heartbeat_at=utcnow(),
                 error=None,

@@ -13,6 +13,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
@@ -21,6 +22,7 @@ from backend.models import ApiToken, Comparison, Scan, Segment
 from backend.schemas import ScanPublic, ScanUploadPublic
 from backend.services.comparisons import comparison_public, new_comparison
 from backend.services.scanfiles import ScanFileInfo
+from tubewatch.scan.geometry import ScannerGeometry
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +50,10 @@ class ScanMeta:
     captured_at: datetime | None = None
     sensor: dict[str, Any] = field(default_factory=dict)
     """Free-form description of the sensor, as the mover or the uploader gave it."""
+    mover_id: int | None = None
+    geometry: ScannerGeometry | None = None
+    """Given by a mover record, a run header or a bag; None: the file's VIEWPOINT, if it has
+    one, else nothing (the core estimates it)."""
 
 
 @dataclass(frozen=True)
@@ -97,6 +103,9 @@ def add_scan(
     suffix = "." + file.info.format
     stored = ctx.storage.put(file.temp_path, "scans", suffix, file.sha256)
     info = file.info
+    geometry = meta.geometry
+    if geometry is None and info.viewpoint is not None:
+        geometry = ScannerGeometry.from_viewpoint(np.asarray(info.viewpoint))
     comparison: Comparison | None = None
     try:
         scan = Scan(
@@ -114,6 +123,8 @@ def add_scan(
             bbox_max=info.bbox_max,
             sensor=meta.sensor,
             mover_run_id=meta.mover_run_id,
+            mover_id=meta.mover_id,
+            geometry=None if geometry is None else geometry.model_dump(mode="json"),
             captured_at=meta.captured_at,
             uploaded_by_token_id=token.id,
         )

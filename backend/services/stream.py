@@ -45,6 +45,7 @@ from backend.models import ApiToken, Comparison, Scan, Segment, Tube
 from backend.services.comparisons import enqueue
 from backend.services.scanfiles import describe_cloud
 from backend.services.scans import ScanFile, ScanMeta, add_scan
+from tubewatch.scan.geometry import ScannerGeometry
 from tubewatch.scan.protocol import (
     HEADER,
     HEADER_SIZE,
@@ -374,6 +375,15 @@ def _canonical(cloud: Any) -> Any:
     )
 
 
+def _header_geometry(header: RunHeader) -> ScannerGeometry | None:
+    """The geometry a run's header gives its scans (source ``given``); None if it cannot."""
+    try:
+        return ScannerGeometry.from_spec(header.sensor_spec())
+    except ValueError as err:  # e.g. a mount translation beyond any tube: not a usable axis
+        log.warning("run %s: no scanner geometry from its header: %s", header.run_id, err)
+        return None
+
+
 def store_segment(
     ctx: ServiceContext, header: RunHeader, cut: CutSegment, token_id: int | None
 ) -> dict[str, Any]:
@@ -406,6 +416,7 @@ def store_segment(
                 kind="auto",
                 mover_run_id=header.run_id,
                 sensor=header.sensor.model_dump(mode="json"),
+                geometry=_header_geometry(header),
             )
             added = add_scan(ctx, session, segment, file, meta, token)
     if added.comparison_id is not None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
@@ -25,6 +25,7 @@ from backend.core.context import ServiceContext
 from backend.core.errors import ServiceError
 from backend.core.storage import Storage
 from backend.models import ApiToken, Segment
+from backend.services.movers import mover_geometry
 from backend.services.scanfiles import ScanFileError, check_suffix, inspect_scan
 from backend.services.scans import AddedScan, ScanFile, ScanMeta, UploadKind, add_scan
 
@@ -192,7 +193,7 @@ async def receive_upload(
         raise
 
 
-SCAN_FORM_FIELDS = ("kind", "mover_run_id", "captured_at", "sensor")
+SCAN_FORM_FIELDS = ("kind", "mover_id", "mover_run_id", "captured_at", "sensor")
 UPLOAD_KINDS: tuple[UploadKind, ...] = ("reference", "comparison", "auto")
 
 
@@ -207,6 +208,14 @@ def parse_scan_form(fields: dict[str, str]) -> ScanMeta:
         raise ServiceError(
             422, f"wrong kind {fields['kind']!r}: expected reference, comparison or auto"
         )
+    mover_id = None
+    if fields.get("mover_id", "").strip():
+        text = fields["mover_id"].strip()
+        if not text.isdigit() or len(text) > 12:
+            raise ServiceError(
+                422, f"mover_id {fields['mover_id']!r} is not a mover's id (an integer)"
+            )
+        mover_id = int(text)
     run_id = fields.get("mover_run_id", "").strip() or None
     if run_id is not None and len(run_id) > 200:
         raise ServiceError(422, "mover_run_id is longer than 200 characters")
@@ -229,7 +238,9 @@ def parse_scan_form(fields: dict[str, str]) -> ScanMeta:
         if not isinstance(parsed, dict):
             raise ServiceError(422, "sensor must be a JSON object")
         sensor = parsed
-    return ScanMeta(kind=kind, mover_run_id=run_id, captured_at=captured_at, sensor=sensor)
+    return ScanMeta(
+        kind=kind, mover_run_id=run_id, captured_at=captured_at, sensor=sensor, mover_id=mover_id
+    )
 
 
 def ingest_upload(
@@ -239,6 +250,8 @@ def ingest_upload(
     this raises. Runs in a worker thread (it reads the whole file)."""
     assert upload.temp_path is not None
     meta = parse_scan_form(upload.fields)
+    if meta.mover_id is not None:
+        meta = replace(meta, geometry=mover_geometry(session, meta.mover_id))
     try:
         check_suffix(upload.filename)
         if upload.size_bytes == 0:

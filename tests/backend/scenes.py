@@ -1,9 +1,11 @@
 """Small synthetic tube scans for the service tests: a ray-cast 2D LiDAR in a round tube.
 
-The scanner sits on the tube axis, at (y, z) = (0, 1.2) m (the core's default sensor axis),
-and sweeps a plane across the tube every ``line_spacing_m`` along x, as the seed paper's
-mover does. Boxes fixed to the wall give the registration features along the tube;
-``changed=True`` adds an obstacle on the floor, the kind of thing the system must report.
+The scanner sits on the tube axis, at (y, z) = (0, 1.2) m, and sweeps a plane across the tube
+every ``line_spacing_m`` along x, as the seed paper's mover does. Each scan says where its
+scanner was: the cloud's viewpoint (a PCD file's VIEWPOINT), as the core's assembly writes it,
+so no test relies on a default mount. Boxes fixed to the wall give the registration features
+along the tube; ``changed=True`` adds an obstacle on the floor, the kind of thing the system
+must report.
 Occlusion is real: each beam returns the nearest surface only.
 """
 
@@ -62,7 +64,8 @@ def tube_scan(
     noise_m: float = 0.002,
     seed: int = 0,
 ) -> PointCloud:
-    """One scan, points (N, 3) float32; ``offset_m`` shifts the whole scan (mover error)."""
+    """One scan, points (N, 3) float32; ``offset_m`` shifts the whole scan (mover error), the
+    scanner with it; the viewpoint is the scanner's place in the scan's own frame."""
     rng = np.random.default_rng(seed)
     boxes = [*FIXTURES, OBSTACLE] if changed else list(FIXTURES)
     lines = []
@@ -78,4 +81,5 @@ def tube_scan(
         yz = SENSOR_YZ + t[:, None] * d
         lines.append(np.column_stack([np.full(len(t), x), yz]))
     pts = np.concatenate(lines) + np.asarray(offset_m)
-    return PointCloud(pts.astype(np.float32))
+    scanner_yz = SENSOR_YZ + np.asarray(offset_m[1:])
+    return PointCloud(pts.astype(np.float32), viewpoint=np.array([0.0, *scanner_yz, 1, 0, 0, 0]))

@@ -22,6 +22,8 @@ TABLES = {
     "worker_heartbeats",
     # 0002: alarms and webhooks
     "alarm_rules", "alarms", "webhook_endpoints", "webhook_messages", "webhook_attempts",
+    # 0003: movers
+    "movers",
 }  # fmt: skip
 
 
@@ -86,6 +88,7 @@ def test_a_later_migration_can_chain_after_the_service_tables() -> None:
     revisions = {r.revision: r for r in script.walk_revisions()}
     assert revisions["0001"].down_revision is None
     assert revisions["0002"].down_revision == "0001"
+    assert revisions["0003"].down_revision == "0002"
     assert len(script.get_heads()) == 1
 
 

@@ -29,6 +29,7 @@ from tests.backend.stack import (
 )
 from tests.e2e.test_service_e2e import Served
 from tubewatch.io import read_point_cloud
+from tubewatch.scan.assemble import MountParams
 from tubewatch.scan.protocol import (
     HEADER,
     MAGIC,
@@ -40,7 +41,7 @@ from tubewatch.scan.protocol import (
     encode_odometry,
     encode_run_header,
 )
-from tubewatch.simulate import Change, MoverParams, SceneParams
+from tubewatch.simulate import Change, MoverParams, SceneParams, SensorParams
 
 pytestmark = pytest.mark.slow
 
@@ -174,6 +175,11 @@ def test_stream_cut_mid_run_resumes_losing_nothing_and_finds_the_moved_pillar(
         assert sorted(ref_scans) == sorted(cut_scans) == sorted(seg_a.values())
         assert all(s["kind"] == "reference" for s in ref_scans.values())
         assert all(s["kind"] == "comparison" for s in cut_scans.values())
+        # Each stored scan carries the geometry its run header stated (the simulator's mount).
+        mount_yz = SensorParams().mount.as_matrix()[1:3, 3]
+        for scan in [*ref_scans.values(), *cut_scans.values()]:
+            assert scan["geometry"]["source"] == "given", scan["geometry"]
+            assert scan["geometry"]["axis_yz_m"] == pytest.approx(mount_yz, abs=1e-9)
         # Nothing lost, nothing doubled: the cut run's segment files are those of the whole run.
         for name in ("S1", "S2"):
             a, b = cut_scans[seg_a[name]], whole_scans[seg_b[name]]
@@ -189,6 +195,9 @@ def test_stream_cut_mid_run_resumes_losing_nothing_and_finds_the_moved_pillar(
                 http, operator, seg["comparison_id"], timeout_s=300
             )
         assert all(j["status"] == "done" for j in jobs.values()), jobs
+        for sid, job in jobs.items():  # the worker gave the core each scan's own geometry
+            assert job["geometry"]["reference"] == ref_scans[sid]["geometry"]
+            assert job["geometry"]["comparison"] == cut_scans[sid]["geometry"]
         anomalies = {
             sid: http.get(
                 f"/api/v1/comparisons/{job['id']}/anomalies", headers=auth(operator)
@@ -288,12 +297,15 @@ def test_a_rosbag_uploaded_over_rest_replays_to_the_cloud_of_the_direct_stream(
     served: tuple[Stack, Served, dict[str, str]], tmp_path: Path
 ) -> None:
     from tubewatch.io.rosbag import write_rosbag_ros1
-    from tubewatch.simulate import SensorParams, simulate_run
+    from tubewatch.simulate import simulate_run
 
     _, server, tokens = served
     mover, operator, admin = tokens["mover"], tokens["operator"], tokens["admin"]
     mover_params = MOVER.model_copy(update={"start_time_s": 100.0})  # ROS stamps are >= 0
-    run = simulate_run(SCENE, SensorParams(), mover_params, 5)
+    # A mount of its own (not the simulator's), so the stored geometry can only come from the TF.
+    mount = MountParams(translation_m=(0.0, 0.25, 1.1), rpy_deg=(180.0, 0.0, 0.0))
+    sensor = SensorParams(mount=mount)
+    run = simulate_run(SCENE, sensor, mover_params, 5)
     bag = write_rosbag_ros1(
         tmp_path / "run.bag", run.lines, run.odometry, T_body_sensor=run.sensor.mount.as_matrix()
     )
@@ -302,8 +314,14 @@ def test_a_rosbag_uploaded_over_rest_replays_to_the_cloud_of_the_direct_stream(
         tube_bag, seg_bag = _tube(http, admin)
         direct = asyncio.run(
             stream_simulated(
-                server.base, mover, str(tube_direct), scene=SCENE, mover=mover_params, seed=5
-            )
+                server.base,
+                mover,
+                str(tube_direct),
+                scene=SCENE,
+                sensor=sensor,
+                mover=mover_params,
+                seed=5,
+            )  # fmt: skip
         )
         refused = http.post(
             f"/api/v1/tubes/{tube_bag}/runs",
@@ -334,6 +352,13 @@ def test_a_rosbag_uploaded_over_rest_replays_to_the_cloud_of_the_direct_stream(
             assert len(a) == len(b) > 50_000
             # The bag keeps times in nanoseconds and angles in float32: float32 rounding only.
             assert np.abs(a.points - b.points).max() < 1e-5
+            # The bag's TF and the stream's header both give the mount: the same geometry.
+            for scan in (direct_scans[seg_direct[name]], bag_scans[seg_bag[name]]):
+                assert scan["geometry"]["source"] == "given", scan
+                assert scan["geometry"]["axis_yz_m"] == pytest.approx([0.25, 1.1], abs=1e-9)
+                assert scan["geometry"]["rotation_hz"] == pytest.approx(
+                    sensor.rotation_hz, rel=1e-3
+                )
         with pytest.raises(StreamError):
             asyncio.run(
                 stream_simulated(

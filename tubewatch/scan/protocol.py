@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from tubewatch.scan.assemble import AssembleParams, MountParams, check_odometry
+from tubewatch.scan.geometry import SensorSpec
 from tubewatch.scan.types import IDENTITY_4X4, Odometry, RigidMatrix4, ScanLine
 
 if TYPE_CHECKING:
@@ -181,6 +182,16 @@ class RunHeader(BaseModel):
     def mount_matrix(self) -> NDArray[np.float64]:
         """T_body_sensor as a (4, 4) float64 array."""
         return np.asarray(self.T_body_sensor, dtype=np.float64)
+
+    def sensor_spec(self) -> SensorSpec:
+        """The scanner as this header states it: its mount (the axis) and its sensor. The run's
+        points are assembled through this mount, so the axis is where the scanner is in them."""
+        return SensorSpec(
+            T_body_sensor=self.T_body_sensor,
+            fov_deg=min(360.0, math.degrees(self.sensor.fov_rad)),
+            rotation_hz=self.sensor.rotation_hz,
+            pulse_rate_hz=self.sensor.pulse_rate_hz,
+        )
 
     def assemble_params(self) -> AssembleParams:
         """The assembly parameters this run's sensor and mount imply (deskew on)."""

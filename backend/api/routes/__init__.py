@@ -7,6 +7,7 @@ from backend.api.routes import (
     anomalies,
     comparisons,
     health,
+    movers,
     reports,
     scans,
     segments,
@@ -18,7 +19,7 @@ from backend.api.routes import (
 )
 
 api_router = APIRouter(prefix="/api/v1")
-for module in (health, tokens, tubes, segments, scans, comparisons, anomalies):
+for module in (health, tokens, movers, tubes, segments, scans, comparisons, anomalies):
     api_router.include_router(module.router)
 for module in (viewer, reports, stream, alarms, webhooks):
     api_router.include_router(module.router)

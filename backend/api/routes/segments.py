@@ -46,6 +46,10 @@ UPLOAD_BODY = {
                     "properties": {
                         "file": {"type": "string", "format": "binary"},
                         "kind": {"type": "string", "enum": ["reference", "comparison", "auto"]},
+                        "mover_id": {
+                            "type": "integer",
+                            "description": "The mover that scanned it: its sensor geometry",
+                        },
                         "mover_run_id": {"type": "string"},
                         "captured_at": {"type": "string", "format": "date-time"},
                         "sensor": {"type": "string", "description": "JSON object"},
