@@ -19,6 +19,7 @@ from tubewatch.scan.types import ProgressFn
 
 if TYPE_CHECKING:  # imported where used, so the commands start fast
     from tubewatch.compare.pipeline import ComparisonResult, PipelineParams
+    from tubewatch.scan.geometry import ScannerGeometry
 
 SERVICE_COMMANDS = {"serve", "token", "worker", "migrate"}
 
@@ -75,7 +76,7 @@ def _pipeline_params(args: argparse.Namespace) -> PipelineParams:
     return params.model_copy(update={"detection": det, "tube": tube})
 
 
-def _mover_geometry(path: str):  # noqa: ANN202
+def _mover_geometry(path: str) -> ScannerGeometry:
     """The scanner geometry in a mover file: ``{"sensor": {...}}`` or the sensor object."""
     from pydantic import ValidationError
 
@@ -96,7 +97,9 @@ def _mover_geometry(path: str):  # noqa: ANN202
         raise ValueError(f"mover file {path}: {problems}") from None
 
 
-def _geometries(args: argparse.Namespace) -> tuple:
+def _geometries(
+    args: argparse.Namespace,
+) -> tuple[ScannerGeometry | None, ScannerGeometry | None]:
     """(reference, comparison) ScannerGeometry from the command line; None: not stated."""
     from tubewatch.scan.geometry import ScannerGeometry, SensorSpec
 

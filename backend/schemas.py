@@ -207,19 +207,22 @@ class ComparisonCreate(BaseModel):
     )
 
 
-class ComparisonGeometryPublic(BaseModel):
-    """The scanner geometry of each scan of a comparison."""
+class ScanPairGeometry(BaseModel):
+    reference: ScannerGeometry | None
+    comparison: ScannerGeometry | None
 
-    reference: ScannerGeometry | None = Field(
-        description="What the worker gave the core for the reference scan: its stored geometry "
-        "when given; null: the core used the file's VIEWPOINT or estimated it."
-    )
-    comparison: ScannerGeometry | None = Field(description="The same for the comparison scan.")
-    used: dict[str, Any] | None = Field(
-        default=None,
-        description="The core's own account of the geometry it used (its result's geometry), "
-        "where the core reports one.",
-    )
+
+class ComparisonGeometryPublic(BaseModel):
+    """The scanner geometry of each scan of a comparison.
+
+    stored: each scan's geometry as stored with it; the worker hands the core those of source
+    ``given`` and leaves the rest to it (it reads a file's VIEWPOINT itself, else estimates).
+    used: what the core used for each scan (``given``, ``viewpoint`` or ``estimated``, with the
+    estimate's uncertainty); null where the core did not report it.
+    """
+
+    stored: ScanPairGeometry
+    used: ScanPairGeometry | None = None
 
 
 class ComparisonPublic(_Public):

@@ -173,7 +173,7 @@ def _given(stored: dict[str, Any] | None) -> ScannerGeometry | None:
 
 
 def _dumped(geometry: ScannerGeometry | None) -> dict[str, Any] | None:
-    return None if geometry is None else geometry.model_dump(mode="json")
+    return None if geometry is None else _finite_or_none(geometry.model_dump(mode="json"))
 
 
 def _viewer_artefact(result: Any, chainage_start_m: float) -> ViewerArtefact:
@@ -246,6 +246,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
         params_json = dict(job.params)
         ref_file = (reference.id, reference.path, reference.sha256)
         cmp_file = (scan.id, scan.path, scan.sha256)
+        stored_geometry = {"reference": reference.geometry, "comparison": scan.geometry}
         ref_geometry, cmp_geometry = _given(reference.geometry), _given(scan.geometry)
         to_tube_m = file_to_tube_m(
             segment.chainage_start_m,
@@ -339,9 +340,11 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
                 timings_s=_finite_or_none(dict(result.timings_s)),
                 tube_summary=tube_json["summary"],
                 geometry={
-                    "reference": _dumped(ref_geometry),
-                    "comparison": _dumped(cmp_geometry),
-                    "used": _finite_or_none(result.to_json_dict().get("geometry")),
+                    "stored": stored_geometry,
+                    "used": {
+                        "reference": _dumped(result.reference_geometry),
+                        "comparison": _dumped(result.comparison_geometry),
+                    },
                 },
                 finished_at=utcnow(),
                 heartbeat_at=utcnow(),

@@ -195,9 +195,10 @@ def test_stream_cut_mid_run_resumes_losing_nothing_and_finds_the_moved_pillar(
                 http, operator, seg["comparison_id"], timeout_s=300
             )
         assert all(j["status"] == "done" for j in jobs.values()), jobs
-        for sid, job in jobs.items():  # the worker gave the core each scan's own geometry
-            assert job["geometry"]["reference"] == ref_scans[sid]["geometry"]
-            assert job["geometry"]["comparison"] == cut_scans[sid]["geometry"]
+        for sid, job in jobs.items():  # the core was given each scan's own geometry
+            assert job["geometry"]["stored"]["reference"] == ref_scans[sid]["geometry"]
+            assert job["geometry"]["stored"]["comparison"] == cut_scans[sid]["geometry"]
+            assert job["geometry"]["used"] == job["geometry"]["stored"]
         anomalies = {
             sid: http.get(
                 f"/api/v1/comparisons/{job['id']}/anomalies", headers=auth(operator)

@@ -1,10 +1,11 @@
-"""Each scan's scanner geometry reaches the comparison: what the worker handed the core is
-stored with the result. No anomaly counts here (detection is not what this tests)."""
+"""Each scan's scanner geometry reaches the comparison: the result stores each scan's geometry
+and what the core used. No anomaly counts here (detection is not what this tests)."""
 
 from __future__ import annotations
 
 import uuid
 
+import pytest
 from fastapi.testclient import TestClient
 
 from tests.backend.scenes import tube_scan
@@ -50,17 +51,18 @@ def test_scans_of_two_movers_are_compared_each_with_its_own_geometry(
     job = wait_for_comparison(client, op, cmp.json()["comparison"]["id"], worker=worker)
     assert job["status"] == "done", job["error"]
 
-    geometry = job["geometry"]
-    assert geometry["reference"] == ref.json()["geometry"]
-    assert geometry["comparison"] == cmp.json()["geometry"]
-    assert geometry["reference"]["source"] == geometry["comparison"]["source"] == "given"
-    assert geometry["reference"]["axis_yz_m"] == [0.0, 1.2]
-    assert geometry["reference"]["rotation_hz"] == 20.0
-    assert geometry["comparison"]["axis_yz_m"] == [0.01, 1.19]
-    assert geometry["comparison"]["rotation_hz"] == 40.0
-    assert geometry["used"] is None or isinstance(geometry["used"], dict)
+    stored, used = job["geometry"]["stored"], job["geometry"]["used"]
+    assert stored["reference"] == ref.json()["geometry"]
+    assert stored["comparison"] == cmp.json()["geometry"]
+    assert stored["reference"]["axis_yz_m"] == [0.0, 1.2]
+    assert stored["reference"]["rotation_hz"] == 20.0
+    assert stored["comparison"]["axis_yz_m"] == [0.01, 1.19]
+    assert stored["comparison"]["rotation_hz"] == 40.0
+    # The core used exactly what each mover states, for each scan its own.
+    assert used == stored
+    assert used["reference"]["source"] == used["comparison"]["source"] == "given"
     listed = client.get(f"/api/v1/segments/{seg['id']}/comparisons", headers=auth(op)).json()
-    assert listed["data"][0]["geometry"] == geometry
+    assert listed["data"][0]["geometry"] == job["geometry"]
 
 
 def test_without_movers_the_core_is_left_the_files_viewpoints(
@@ -74,5 +76,10 @@ def test_without_movers_the_core_is_left_the_files_viewpoints(
     assert ref.json()["geometry"]["source"] == cmp.json()["geometry"]["source"] == "viewpoint"
     job = wait_for_comparison(client, op, cmp.json()["comparison"]["id"], worker=worker)
     assert job["status"] == "done", job["error"]
-    # The core reads a file's VIEWPOINT itself: the worker passes no geometry for it.
-    assert job["geometry"]["reference"] is None and job["geometry"]["comparison"] is None
+    # The worker hands the core no geometry here: it reads each file's VIEWPOINT itself.
+    stored, used = job["geometry"]["stored"], job["geometry"]["used"]
+    assert stored["reference"] == ref.json()["geometry"]
+    assert stored["comparison"] == cmp.json()["geometry"]
+    for which in ("reference", "comparison"):
+        assert used[which]["source"] == "viewpoint", used
+        assert used[which]["axis_yz_m"] == pytest.approx(stored[which]["axis_yz_m"])
