@@ -13,12 +13,19 @@ import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+from tubewatch.scan.types import ProgressFn
+
+if TYPE_CHECKING:  # imported where used, so the commands start fast
+    from tubewatch.compare.pipeline import ComparisonResult, PipelineParams
+    from tubewatch.scan.geometry import ScannerGeometry
 
 SERVICE_COMMANDS = {"serve", "token", "worker", "migrate"}
 
 
 @contextmanager
-def progress_bar(desc: str, enabled: bool = True) -> Iterator:
+def progress_bar(desc: str, enabled: bool = True) -> Iterator[ProgressFn]:
     """A tqdm bar driven by ``on_progress(fraction, stage)`` callbacks (to stderr)."""
     from tqdm import tqdm
 
@@ -54,7 +61,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def _pipeline_params(args: argparse.Namespace):  # noqa: ANN202
+def _pipeline_params(args: argparse.Namespace) -> PipelineParams:
     from tubewatch.compare.pipeline import PipelineParams
     from tubewatch.compare.tube import EnvelopeParams
 
@@ -69,7 +76,7 @@ def _pipeline_params(args: argparse.Namespace):  # noqa: ANN202
     return params.model_copy(update={"detection": det, "tube": tube})
 
 
-def _mover_geometry(path: str):  # noqa: ANN202
+def _mover_geometry(path: str) -> ScannerGeometry:
     """The scanner geometry in a mover file: ``{"sensor": {...}}`` or the sensor object."""
     from pydantic import ValidationError
 
@@ -90,7 +97,9 @@ def _mover_geometry(path: str):  # noqa: ANN202
         raise ValueError(f"mover file {path}: {problems}") from None
 
 
-def _geometries(args: argparse.Namespace) -> tuple:
+def _geometries(
+    args: argparse.Namespace,
+) -> tuple[ScannerGeometry | None, ScannerGeometry | None]:
     """(reference, comparison) ScannerGeometry from the command line; None: not stated."""
     from tubewatch.scan.geometry import ScannerGeometry, SensorSpec
 
@@ -142,7 +151,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def format_summary(result) -> str:  # noqa: ANN001
+def format_summary(result: ComparisonResult) -> str:
     reg = result.registration
     t = reg.T_reference_comparison[:3, 3]
     lines = [

@@ -11,6 +11,8 @@ from typing import Any, Literal
 
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 
+from tubewatch.scan.geometry import ScannerGeometry, SensorSpec
+
 Role = Literal["mover", "operator", "admin"]
 ScanKind = Literal["reference", "comparison"]
 JobStatus = Literal["queued", "running", "done", "failed"]
@@ -120,6 +122,43 @@ class TubeInfoPublic(BaseModel):
     )
 
 
+# --- movers -----------------------------------------------------------------------------
+
+
+class MoverCreate(BaseModel):
+    """A rail mover and its scanner: ``sensor`` needs ``axis_yz_m`` (or ``T_body_sensor``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=200)
+    description: str = Field(default="", max_length=10_000)
+    sensor: SensorSpec
+
+
+class MoverUpdate(BaseModel):
+    """Fields to change; ``sensor`` replaces the whole sensor (scans keep what they stored)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str | None = Field(default=None, min_length=1, max_length=200)
+    description: str | None = Field(default=None, max_length=10_000)
+    sensor: SensorSpec | None = None
+
+
+class MoverPublic(_Public):
+    id: int
+    name: str
+    description: str
+    sensor: SensorSpec
+    created_at: datetime
+    updated_at: datetime
+
+
+class MoversPublic(BaseModel):
+    data: list[MoverPublic]
+    count: int
+
+
 # --- scans ------------------------------------------------------------------------------
 
 
@@ -138,6 +177,12 @@ class ScanPublic(_Public):
     bbox_max: list[float]
     sensor: dict[str, Any]
     mover_run_id: str | None
+    mover_id: int | None = None
+    geometry: ScannerGeometry | None = Field(
+        default=None,
+        description="The scanner's geometry stored with the scan: source given (a mover record, "
+        "a run header, a bag's TF) or viewpoint (the file's); null: the core estimates it.",
+    )
     captured_at: datetime | None
     uploaded_at: datetime
     is_reference: bool = False
@@ -162,6 +207,24 @@ class ComparisonCreate(BaseModel):
     )
 
 
+class ScanPairGeometry(BaseModel):
+    reference: ScannerGeometry | None
+    comparison: ScannerGeometry | None
+
+
+class ComparisonGeometryPublic(BaseModel):
+    """The scanner geometry of each scan of a comparison.
+
+    stored: each scan's geometry as stored with it; the worker hands the core those of source
+    ``given`` and leaves the rest to it (it reads a file's VIEWPOINT itself, else estimates).
+    used: what the core used for each scan (``given``, ``viewpoint`` or ``estimated``, with the
+    estimate's uncertainty); null where the core did not report it.
+    """
+
+    stored: ScanPairGeometry
+    used: ScanPairGeometry | None = None
+
+
 class ComparisonPublic(_Public):
     id: int
     segment_id: int
@@ -175,6 +238,7 @@ class ComparisonPublic(_Public):
     registration: dict[str, Any] | None
     timings_s: dict[str, Any] | None
     tube: dict[str, Any] | None = None
+    geometry: ComparisonGeometryPublic | None = None
     error: str | None
     trigger: str
     attempts: int
@@ -239,6 +303,50 @@ class AnomalyReview(BaseModel):
         description="new | acknowledged | false_positive | resolved",
     )
     note: str = Field(default="", max_length=10_000)
+
+
+# --- viewer links and reports ----------------------------------------------------------
+
+
+class ViewerLinkPublic(BaseModel):
+    comparison_id: int
+    url: str = Field(description="Open this in a browser (or an iframe): the 3D viewer.")
+    ticket: str
+    expires_at: datetime
+
+
+class ViewerSessionPublic(BaseModel):
+    """What the viewer needs besides the points (``GET /viewer/viewer.npz``)."""
+
+    tube_name: str
+    segment: SegmentPublic
+    comparison: ComparisonPublic
+    anomalies: list[AnomalyPublic]
+    chainage_offset_m: float = Field(description="Tube chainage of the viewer frame's x = 0.")
+    envelope: dict[str, Any] | None = Field(description="params.tube.envelope, or None.")
+    viewer_sha256: str
+    expires_at: datetime
+
+
+class DeviationProfilePublic(BaseModel):
+    """|deviation| per chainage bin of both clouds (empty bins are None).
+
+    chainage_m: (B,) bin centres, tube chainage.  comparison_max_mm, comparison_p95_mm,
+    reference_max_mm, reference_p95_mm: (B,), the max and the 95th percentile of |deviation| of
+    the points in a bin.  threshold_mm: the comparison's threshold.
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    comparison_id: int
+    bin_m: float
+    threshold_mm: float
+    chainage_m: list[float]
+    comparison_max_mm: list[float | None]
+    comparison_p95_mm: list[float | None]
+    reference_max_mm: list[float | None]
+    reference_p95_mm: list[float | None]
+    points: int
 
 
 # --- health -----------------------------------------------------------------------------

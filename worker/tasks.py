@@ -6,7 +6,7 @@ import random
 
 from celery import Task
 
-from backend.broker import COMPARE_TASK
+from backend.core.broker import COMPARE_TASK
 from worker.app import app, settings
 from worker.comparison import TransientError, mark_failed, run_comparison
 from worker.context import current_context
@@ -17,7 +17,7 @@ __all__ = ["compare_scans", "deliver_webhook"]
 
 def retry_delay_s(retries: int) -> float:
     """Exponential backoff with jitter, capped at five minutes."""
-    base = settings.task_retry_backoff_s * (2**retries)
+    base = settings.task_retry_backoff_s * 2.0**retries
     return min(base, 300.0) * random.uniform(0.75, 1.25)
 
 
