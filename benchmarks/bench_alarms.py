@@ -24,8 +24,8 @@ from typing import Any
 
 from fastapi.testclient import TestClient
 
-from backend.main import create_app
-from backend.webhooks import generate_secret, verify
+from backend.alarms.webhooks import generate_secret, verify
+from backend.api.app import create_app
 from tests.backend.receiver import Receiver, with_webhook_settings
 from tests.backend.scenes import tube_scan
 from tests.backend.stack import (

@@ -96,11 +96,11 @@ def _server_path(run: Any) -> dict:
     assemble, cut and store, in this process, to tell the server's cost from the link's."""
     from apps.mover import encode_run, header_for_simulation
     from backend.cli import create_admin_token
-    from backend.context import ServiceContext
-    from backend.db import migrate
+    from backend.core.context import ServiceContext
+    from backend.core.db import migrate
+    from backend.core.settings import Settings
     from backend.models import Segment, Tube
-    from backend.settings import Settings
-    from backend.stream import RunRegistry
+    from backend.services.stream import RunRegistry
     from tubewatch.scan.protocol import decode_frame
 
     with tempfile.TemporaryDirectory(prefix="tw-bench-path-") as tmp:
@@ -146,7 +146,7 @@ def _server_path(run: Any) -> dict:
 
 
 def _latency(dep: _Deployment, http: httpx.Client, tokens: dict[str, str], quick: bool) -> dict:
-    from backend.stream import SEGMENT_OVERLAP_M
+    from backend.services.stream import SEGMENT_OVERLAP_M
     from tubewatch.simulate import Change
 
     end = 5.5 if quick else 15.5
