@@ -63,8 +63,15 @@ def test_known_rigid_transform_is_recovered_from_noisy_guesses(noise: np.ndarray
     # Over the segment's own points: the estimate may carry a small along-track scale, which
     # moves its translation at x = 0 but not the fit where the points are.
     rms = mapping_rms(result.T_reference_comparison, T_true, cmp.points)
-    assert rms < 0.003 and r_err < 0.02, (rms, t_err, r_err, result.notes)
+    # The rotation part carries the along-track shears the fixtures fix only to millimetres
+    # (a shear of 1 mm per m reads as 0.06 degrees): the fit where the points are is what counts.
+    assert rms < 0.003 and r_err < 0.1, (rms, t_err, r_err, result.notes)
     assert result.rmse_m < 0.008
+    # The x uncertainty registration reports covers its actual x error where the points are.
+    p = cmp.points.astype(np.float64)
+    est = p @ result.T_reference_comparison[:3, :3].T + result.T_reference_comparison[:3, 3]
+    true = p @ T_true[:3, :3].T + T_true[:3, 3]
+    assert np.mean(np.abs(est[:, 0] - true[:, 0]) <= result.x_bound_at(est)) > 0.99
 
 
 def test_encoder_scale_offset_and_yaw_are_corrected_against_truth() -> None:

@@ -303,3 +303,46 @@ def _severity(
     if size >= params.severity_medium_m:
         return "medium"
     return "low"
+
+
+def add_envelope_intrusions(
+    objects: Objects,
+    comparison_points: NDArray[np.floating],
+    comparison_deviation_m: NDArray[np.floating],
+    in_envelope: NDArray[np.bool_],
+    params: ObjectParams,
+    *,
+    chainage_origin_m: float = 0.0,
+) -> Objects:
+    """Comparison points (M, 3) inside the vehicle envelope (``in_envelope`` (M,)) that are not
+    already part of an anomaly become critical intrusions, whatever the reference says: the
+    envelope must be empty. Groups of at least ``params.min_points`` count."""
+    cmp = np.asarray(comparison_points, dtype=np.float64)
+    labels = objects.comparison_labels.copy()
+    groups = group_points(cmp, in_envelope & (labels < 0), params)
+    out = list(objects.anomalies)
+    for g in range(groups.n_groups):
+        sel = groups.labels == g
+        pts = cmp[sel]
+        centre = pts.mean(axis=0)
+        dev = np.abs(np.nan_to_num(np.asarray(comparison_deviation_m)[sel], nan=0.0))
+        aid = len(out)
+        labels[sel] = aid
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        out.append(
+            Anomaly(
+                id=aid,
+                kind="intrusion",
+                centroid=(float(centre[0]), float(centre[1]), float(centre[2])),
+                bbox_min=(float(lo[0]), float(lo[1]), float(lo[2])),
+                bbox_max=(float(hi[0]), float(hi[1]), float(hi[2])),
+                chainage_m=chainage_origin_m + float(centre[0]),
+                max_deviation_m=float(dev.max()),
+                mean_deviation_m=float(dev.mean()),
+                n_points=int(sel.sum()),
+                severity=_severity(0.0, hi - lo, True, params),
+                in_envelope=True,
+                n_points_comparison=int(sel.sum()),
+            )
+        )
+    return Objects(out, labels, objects.reference_labels, objects.unconfirmed)

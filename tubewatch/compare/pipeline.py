@@ -8,19 +8,26 @@ parameters with the result so it can be reproduced.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 
 from tubewatch.compare.detect import ChangeResult, DetectionParams, detect_changes
-from tubewatch.compare.objects import Anomaly, ObjectParams, build_anomalies, group_points
+from tubewatch.compare.objects import (
+    Anomaly,
+    ObjectParams,
+    add_envelope_intrusions,
+    build_anomalies,
+    group_points,
+)
 from tubewatch.compare.register import (
     RegistrationParams,
     RegistrationResult,
     register,
 )
+from tubewatch.compare.scan_model import ScanModel
 from tubewatch.compare.tube import (
     TubeParams,
     TubeProfile,
@@ -28,10 +35,8 @@ from tubewatch.compare.tube import (
     envelope_intrusions,
     min_clearance,
 )
-from tubewatch.compare.voxel import build_voxel_map
 from tubewatch.scan.axis_estimate import estimate_geometry
 from tubewatch.scan.geometry import ScannerGeometry
-from tubewatch.scan.lines import estimate_line_spacing
 from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
 
 
@@ -132,44 +137,40 @@ def compare(
     timings["geometry"] = time.perf_counter() - t
     on_progress(0.02, "register")
 
-    # 1. Align the comparison to the reference: encoder prior, robust ICP, fixtures along x.
+    # 1. The reference as the stages see it: its plane map serves registration and detection.
     t = time.perf_counter()
-    # One plane map of the reference serves registration (targets, normals) and detection.
-    ref_map = build_voxel_map(ref, params.detection.plane_voxel_m, with_covariance=True)
+    det = params.detection
+    ref_model = ScanModel.build(ref, ref_geom, det.plane_voxel_m)
+
+    # 2. Align the comparison to the reference: encoder prior, robust ICP, fixtures along x.
     reg = register(
         ref_cloud,
         cmp_cloud,
         params.registration,
         T_init=T_init,
         reference_map=(
-            ref_map if params.registration.voxel_size_m == params.detection.plane_voxel_m else None
+            ref_model.planes if params.registration.voxel_size_m == det.plane_voxel_m else None
         ),
         on_progress=lambda f, s: on_progress(0.45 * f, s),
     )
     cmp_aligned = reg.apply(cmp_cloud.points)
-    timings["register"] = time.perf_counter() - t
-
-    # 2. Changes both ways with a level of detection (Eq. 3 distances, M3C2's LoD, free space).
-    on_progress(0.45, "detect")
-    t = time.perf_counter()
-    det = params.detection
     # The comparison's axis seen in the reference frame (registration moved its points).
     x_mid = float(np.median(cmp_cloud.points[:, 0]))
-    cmp_geom_in_ref = cmp_geom.mapped(reg.T_reference_comparison, x_mid)
+    cmp_model = ScanModel.build(
+        cmp_aligned, cmp_geom.mapped(reg.T_reference_comparison, x_mid), det.plane_voxel_m
+    )
+    timings["register"] = time.perf_counter() - t
+
+    # 3. Changes both ways with a level of detection (Eq. 3 distances, M3C2's LoD, free space);
+    # along x a change must hold over registration's bound there.
+    on_progress(0.45, "detect")
+    t = time.perf_counter()
     changes = detect_changes(
-        ref,
-        cmp_aligned,
-        det,
-        reference_axis_yz=ref_geom.axis_yz_m,
-        comparison_axis_yz=cmp_geom_in_ref.axis_yz_m,
-        registration_error_m=_reg_error(reg),
-        reference_planes=ref_map,
-        # The x tolerance follows what registration left uncertain along the axis there.
-        x_bound=reg.x_bound_at,
+        ref_model, cmp_model, det, registration_error_m=_reg_error(reg), x_bound=reg.x_bound_at
     )
     timings["detect"] = time.perf_counter() - t
 
-    # 3. Group changed points into anomaly objects; anything in the envelope is critical.
+    # 4. Group changed points into anomaly objects; anything in the envelope is critical.
     on_progress(0.8, "objects")
     t = time.perf_counter()
     env_mask = (
@@ -177,48 +178,45 @@ def compare(
     )
     small = params.objects.min_partner_points
     cmp_groups = group_points(cmp_aligned, changes.comparison.changed, params.objects, small)
-    ref_groups = group_points(ref, changes.reference.changed, params.objects, small)
+    ref_groups = group_points(ref_model.points, changes.reference.changed, params.objects, small)
     objects = build_anomalies(
         cmp_aligned,
         changes.comparison.deviation_m,
         cmp_groups,
-        ref,
+        ref_model.points,
         changes.reference.deviation_m,
         ref_groups,
         params.objects,
         chainage_origin_m=float(reference.origin[0]),
         in_envelope=env_mask,
-        comparison_line_spacing_m=estimate_line_spacing(cmp_aligned),
-        reference_line_spacing_m=estimate_line_spacing(ref.astype(np.float64)),
+        comparison_line_spacing_m=cmp_model.line_spacing_m,
+        reference_line_spacing_m=ref_model.line_spacing_m,
     )
+    if env_mask is not None:
+        objects = add_envelope_intrusions(
+            objects,
+            cmp_aligned,
+            changes.comparison.deviation_m,
+            env_mask,
+            params.objects.model_copy(update={"min_points": params.tube.envelope_min_points}),
+            chainage_origin_m=float(reference.origin[0]),
+        )
     anomalies, cmp_labels, ref_labels = (
         objects.anomalies,
         objects.comparison_labels,
         objects.reference_labels,
     )
-    if env_mask is not None:
-        anomalies, cmp_labels = _envelope_intrusions(
-            anomalies,
-            cmp_labels,
-            cmp_aligned,
-            changes.comparison.deviation_m,
-            env_mask,
-            params,
-            float(reference.origin[0]),
-        )
     timings["objects"] = time.perf_counter() - t
 
-    # 4. The tube itself: centreline, gradient, diameter, ovality, envelope clearance.
+    # 5. The tube itself: centreline, gradient, diameter, ovality, envelope clearance.
     on_progress(0.9, "tube")
     t = time.perf_counter()
     profile = analyse_tube(ref, params.tube, chainage_origin_m=float(reference.origin[0]))
     if params.tube.envelope is not None and env_mask is not None:
-        profile = TubeProfile(
-            **{
-                **profile.__dict__,
-                "envelope_points": int(env_mask.sum()),
-                "min_clearance_m": min_clearance(cmp_aligned, params.tube.envelope),
-            }
+        profile = replace(
+            profile,
+            envelope_points=int(env_mask.sum()),
+            min_clearance_m=min_clearance(cmp_aligned, params.tube.envelope),
         )
     timings["tube"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
@@ -229,7 +227,7 @@ def compare(
         tube=profile,
         timings_s=timings,
         params=params,
-        reference_points=ref,
+        reference_points=ref_model.points.astype(np.float32),
         reference_origin=reference.origin.copy(),
         aligned_comparison=PointCloud(
             cmp_aligned.astype(np.float32), dict(cmp_cloud.fields), reference.origin.copy()
@@ -261,49 +259,3 @@ def _reg_error(reg: RegistrationResult) -> float:
     """
     err = reg.alignment_error_m
     return float(err) if np.isfinite(err) else 0.05
-
-
-def _envelope_intrusions(
-    anomalies: list[Anomaly],
-    cmp_labels: NDArray[np.int32],
-    cmp_aligned: NDArray[np.float64],
-    deviation: NDArray[np.float32],
-    env_mask: NDArray[np.bool_],
-    params: PipelineParams,
-    chainage_origin_m: float,
-) -> tuple[list[Anomaly], NDArray[np.int32]]:
-    """Points in the envelope not already part of an anomaly become critical intrusions."""
-    from tubewatch.compare.objects import Grouping, _severity
-
-    free = env_mask & (cmp_labels < 0)
-    groups: Grouping = group_points(
-        cmp_aligned,
-        free,
-        params.objects.model_copy(update={"min_points": params.tube.envelope_min_points}),
-    )
-    out = list(anomalies)
-    for g in range(groups.n_groups):
-        sel = groups.labels == g
-        pts = cmp_aligned[sel]
-        centre = pts.mean(axis=0)
-        dev = np.abs(np.nan_to_num(deviation[sel], nan=0.0))
-        aid = len(out)
-        cmp_labels[sel] = aid
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        out.append(
-            Anomaly(
-                id=aid,
-                kind="intrusion",
-                centroid=(float(centre[0]), float(centre[1]), float(centre[2])),
-                bbox_min=(float(lo[0]), float(lo[1]), float(lo[2])),
-                bbox_max=(float(hi[0]), float(hi[1]), float(hi[2])),
-                chainage_m=chainage_origin_m + float(centre[0]),
-                max_deviation_m=float(dev.max()),
-                mean_deviation_m=float(dev.mean()),
-                n_points=int(sel.sum()),
-                severity=_severity(0.0, hi - lo, True, params.objects),
-                in_envelope=True,
-                n_points_comparison=int(sel.sum()),
-            )
-        )
-    return out, cmp_labels

@@ -20,7 +20,13 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 
-from tubewatch.compare.register.along_track import AlongTrackFit, AlongTrackParams, fit_along_track
+from tubewatch.compare.register.along_track import (
+    AlongTrackFit,
+    AlongTrackParams,
+    background_cells,
+    fit_along_track,
+    on_background,
+)
 from tubewatch.compare.register.global_init import fpfh_ransac
 from tubewatch.compare.register.icp import apply_transform, residual_rms, robust_icp
 from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes
@@ -62,6 +68,8 @@ class RegistrationParams(BaseModel):
     """Any other direction is degenerate below this."""
     along_track: AlongTrackParams | None = AlongTrackParams()
     """Fix x, scale and shears from fixtures (tube scans); None: keep ICP's x."""
+    pooled_planes: bool = True
+    """Fit each target plane to its voxel's 26 neighbours as well (False: to the voxel alone)."""
     translation_eps_m: float = 1e-4
     rotation_eps_rad: float = 1e-5
     global_fallback_voxel_m: float = 0.10
@@ -192,7 +200,7 @@ def register(
     on_progress(0.05, "register: downsample")
     if reference_map is None:
         reference_map = build_voxel_map(ref, params.voxel_size_m, with_covariance=True)
-    planes = fit_planes(reference_map, min_points=4)
+    planes = fit_planes(reference_map, min_points=4, pooled=params.pooled_planes)
     if int(planes.well_defined.sum()) < 50:
         raise ValueError(
             f"the reference has only {int(planes.well_defined.sum())} planar patches: "
@@ -203,31 +211,42 @@ def register(
     # weighs as much as a full one. A uniform draw keeps the noise zero-mean.
     cmp_ds = _subsample(cmp, params.max_source_points, 3)
 
-    # 1. The cross-section: robust ICP from the prior, x held where the geometry cannot fix it.
-    on_progress(0.15, "register: icp")
-    icp = robust_icp(reference_map, planes, cmp_ds, T_init, params, on_progress)
-    T = icp.T
-    degenerate = icp.degenerate
-
-    # 2. The axis: offset, scale and shears from the fixtures, with x's uncertainty.
-    fit: AlongTrackFit | None = None
-    if params.along_track is not None:
-        on_progress(0.85, "register: along-track")
-        moved = apply_transform(T, cmp)
-        fit = fit_along_track(
-            ref,
-            moved,
-            params.along_track,
-            estimate_line_spacing(ref),
-            estimate_line_spacing(moved),
+    at = params.along_track
+    if at is None:
+        # 1. Robust ICP from the prior on everything (no tube: nothing to fix x with).
+        on_progress(0.15, "register: icp")
+        icp = robust_icp(reference_map, planes, cmp_ds, T_init, params, on_progress)
+        T, degenerate, fit = icp.T, icp.degenerate, None
+    else:
+        # 1. The cross-section first, on what runs along the tube (walls, floor, trays): its
+        # surfaces look the same at any x, so the encoder's x error cannot bias the fit the way
+        # a bracket matched against the wall beside it would.
+        background = background_cells(ref, at)
+        src = cmp_ds[on_background(apply_transform(T_init, cmp_ds), background, at)]
+        on_progress(0.15, "register: icp")
+        # (ICP reports 0.15-0.85 of its own; here it is 0.15-0.5 of registration.)
+        icp = robust_icp(
+            reference_map,
+            planes,
+            src if len(src) >= 0.3 * len(cmp_ds) else cmp_ds,
+            T_init,
+            params,
+            lambda f, stage: on_progress(0.15 + 0.5 * (f - 0.15), stage),
         )
+        # 2. The axis from the fixtures; 3. the cross-section again with every surface, now
+        # that fixtures meet their own counterparts; 4. the axis once more.
+        ctx = _AlongTrackContext(ref, cmp, T_init, at, estimate_line_spacing(ref))
+        T, fit = ctx.step(icp.T)
+        on_progress(0.6, "register: icp")
+        again = params.model_copy(update={"max_iterations": 12})
+        icp = robust_icp(reference_map, planes, cmp_ds, T, again, no_progress)
+        on_progress(0.85, "register: along-track")
+        T, fit = ctx.step(icp.T)
         notes.extend(fit.notes)
+        degenerate = icp.degenerate
         if fit.fixed:
-            T = fit.matrix() @ T
             degenerate = tuple(a for a in degenerate if a not in {"x", "scale_x"})
         else:
-            # The fixtures could not fix x: ICP's x is no evidence either; the encoder's stays.
-            T = _keep_prior_along_x(T, T_init, cmp)
             degenerate = tuple(sorted({*degenerate, "x"}))
 
     # 3. How well stable structure agrees: RMS point-to-plane residual of 5 cm patch centroids
@@ -265,6 +284,32 @@ def register(
         along_track=fit,
         notes=tuple(notes),
     )
+
+
+@dataclass(frozen=True)
+class _AlongTrackContext:
+    """What the along-track step needs beyond the current transform."""
+
+    ref: NDArray[np.float64]
+    cmp: NDArray[np.float64]
+    T_prior: NDArray[np.float64]
+    params: AlongTrackParams
+    reference_line_spacing_m: float
+
+    def step(self, T: NDArray[np.float64]) -> tuple[NDArray[np.float64], AlongTrackFit]:
+        """T with x, scale and shears fixed from the fixtures; where they cannot fix x, with
+        the encoder's x (ICP's x is no evidence either)."""
+        moved = apply_transform(T, self.cmp)
+        fit = fit_along_track(
+            self.ref,
+            moved,
+            self.params,
+            reference_line_spacing_m=self.reference_line_spacing_m,
+            comparison_line_spacing_m=estimate_line_spacing(moved),
+        )
+        if fit.fixed:
+            return fit.matrix() @ T, fit
+        return _keep_prior_along_x(T, self.T_prior, self.cmp), fit
 
 
 def _subsample(points: NDArray[np.float64], n_max: int, seed: int = 0) -> NDArray[np.float64]:

@@ -1,0 +1,288 @@
+"""Free space: where a 2D scanner's rays passed, nothing stood.
+
+Every ray of a 2D LiDAR lies in the cross-section and starts on the scanner's axis. A scan is
+kept as a range image about that axis: per bin along x (``range_bin_x_m``, finer than the scan
+lines) and per bin of beam angle, the count, mean range and mean x of its returns. A scan line
+is a row with returns.
+
+The test, for a query point q of scan A (angle theta, range r about B's axis, at x) against
+scan B, with a tolerance tol along the ray and an along-track bound b (how far registration's x
+may be off there):
+
+    q is in B's free space  <=>  every line of B from the last at or before x - b to the first at
+                                 or after x + b passed beyond r + tol in the angle window about
+                                 theta (at least ``min_free_fraction`` of its returns there),
+                                 and no two of those lines are farther apart than
+                                 ``max_line_gap_m``.
+
+One line alone cannot tell a new object from the end of an old one that registration placed a
+little off, hence lines on both sides, over the whole along-track uncertainty. Where B's rays
+stopped short of r (occlusion, a shadow that moved with an object) or B has no rays there
+(range, field of view), q is not in B's free space: nothing is reported. An uncertain axis
+widens the angle window, so a surface B saw beside q's direction still counts.
+
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict
+
+
+class FreeSpaceParams(BaseModel):
+    """Range-image and free-space test settings; lengths in metres, angles in degrees."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    range_bin_x_m: float = 0.01
+    """Bins along x; below half the line spacing they are made finer (one line a row)."""
+    range_bin_angle_deg: float = 0.25
+    window_angle_deg: float = 0.5
+    """Half-width of the angle window about the query's direction."""
+    axis_sigmas: float = 3.0
+    """The window widens by this many of the axis's uncertainty, seen from the query."""
+    max_line_gap_m: float = 0.10
+    """Lines of B bracketing a query must lie within this of each other."""
+    min_free_fraction: float = 0.8
+    """Share of a line's returns in the window that must pass beyond the query."""
+    min_ray_returns: int = 3
+    """Fewer returns in the window than this do not make a line there."""
+
+
+@dataclass(frozen=True, eq=False)
+class RangeImage:
+    """Per (x-bin, angle-bin) ray statistics of one scan about its axis.
+
+    counts (X, A) int32; mean_range_m, mean_x_m (X, A) float32 (NaN where empty); x0_m the x of
+    bin 0's start; axis_yz_m the axis the angles and ranges are about."""
+
+    counts: NDArray[np.int32]
+    mean_range_m: NDArray[np.float32]
+    mean_x_m: NDArray[np.float32]
+    prev_x: NDArray[np.int32]
+    """(X, A) the nearest row at or before with returns in that angle bin (-1: none)."""
+    next_x: NDArray[np.int32]
+    """(X, A) the nearest row at or after with returns in that angle bin (X: none)."""
+    x0_m: float
+    bin_x_m: float
+    bin_angle_rad: float
+    axis_yz_m: tuple[float, float]
+
+
+def polar(points: NDArray[np.floating], axis_yz: tuple[float, float]) -> tuple[NDArray, NDArray]:
+    """Beam angle (rad, in [-pi, pi)) and in-plane range (m) of points (N, 3) about the axis."""
+    dy = points[:, 1] - axis_yz[0]
+    dz = points[:, 2] - axis_yz[1]
+    return np.arctan2(dz, dy), np.hypot(dy, dz)
+
+
+def bin_x_for(line_spacing_m: float, params: FreeSpaceParams) -> float:
+    """Rows along x: ``range_bin_x_m``, or finer where lines are closer than twice that."""
+    return float(min(params.range_bin_x_m, max(0.4 * line_spacing_m, 0.002)))
+
+
+def build_range_image(
+    points: NDArray[np.floating],
+    axis_yz: tuple[float, float],
+    params: FreeSpaceParams,
+    x0_m: float,
+    x1_m: float,
+    bin_x_m: float,
+) -> RangeImage:
+    """The range image of points (N, 3) about ``axis_yz`` over x in [x0_m, x1_m)."""
+    ba = np.deg2rad(params.range_bin_angle_deg)
+    n_x = int(np.ceil((x1_m - x0_m) / bin_x_m)) + 1
+    n_a = int(np.ceil(2 * np.pi / ba))
+    theta, rng = polar(points, axis_yz)
+    ix = np.floor((points[:, 0] - x0_m) / bin_x_m).astype(np.int64)
+    ia = np.floor((theta + np.pi) / ba).astype(np.int64) % n_a
+    ok = (ix >= 0) & (ix < n_x)
+    flat = ix[ok] * n_a + ia[ok]
+    size = n_x * n_a
+    counts = np.bincount(flat, minlength=size).reshape(n_x, n_a)
+    sums = np.bincount(flat, weights=rng[ok], minlength=size).reshape(n_x, n_a)
+    xs = np.bincount(flat, weights=points[ok, 0], minlength=size).reshape(n_x, n_a)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(counts > 0, sums / counts, np.nan).astype(np.float32)
+        mean_x = np.where(counts > 0, xs / counts, np.nan).astype(np.float32)
+    rows = np.arange(n_x, dtype=np.int32)[:, None]
+    has = counts > 0
+    prev_x = np.maximum.accumulate(np.where(has, rows, -1), axis=0).astype(np.int32)
+    next_x = np.minimum.accumulate(np.where(has, rows, n_x)[::-1], axis=0)[::-1].astype(np.int32)
+    return RangeImage(
+        counts.astype(np.int32), mean, mean_x, prev_x, next_x, x0_m, bin_x_m, ba, axis_yz
+    )
+
+
+def _bracket_test(
+    queries: NDArray[np.float64],
+    tol_m: NDArray[np.float64],
+    image: RangeImage,
+    params: FreeSpaceParams,
+    wa: NDArray[np.int64],
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """The test with no along-track bound, fast: per angle bin of the window the nearest line
+    on each side (B's lines strictly before and after the query along x)."""
+    theta, rng = polar(queries, image.axis_yz_m)
+    n_x, n_a = image.counts.shape
+    ix = np.floor((queries[:, 0] - image.x0_m) / image.bin_x_m).astype(np.int64)
+    ia = np.floor((theta + np.pi) / image.bin_angle_rad).astype(np.int64)
+    inside = (ix >= 1) & (ix < n_x - 1)
+    ix = np.clip(ix, 1, n_x - 2)
+    gap = int(np.ceil(params.max_line_gap_m / image.bin_x_m))
+    side_through = np.zeros((2, len(queries)))
+    side_total = np.zeros((2, len(queries)))
+    reach = np.zeros(len(queries))
+    total_all = np.zeros(len(queries))
+    qx = queries[:, 0]
+    for da in range(-int(wa.max()), int(wa.max()) + 1):
+        use = np.abs(da) <= wa
+        ja = (ia + da) % n_a
+        # A line in the query's own row is on whichever side its mean x says.
+        own = image.counts[ix, ja] > 0
+        own_x = image.mean_x_m[ix, ja]
+        left = np.where(own & (own_x <= qx), ix, image.prev_x[ix - 1, ja])
+        right = np.where(own & (own_x > qx), ix, image.next_x[ix + 1, ja])
+        for side, jx in enumerate((left, right)):
+            valid = use & inside & (jx >= 0) & (jx < n_x) & (np.abs(jx - ix) <= gap)
+            jxc = np.clip(jx, 0, n_x - 1)
+            c = np.where(valid, image.counts[jxc, ja], 0).astype(np.float64)
+            m = image.mean_range_m[jxc, ja].astype(np.float64)
+            side_total[side] += c
+            side_through[side] += np.where(c > 0, np.where(m > rng + tol_m, c, 0.0), 0.0)
+            reach += np.where(c > 0, np.where(m > rng - tol_m, c, 0.0), 0.0)
+            total_all += c
+    enough = (side_total >= params.min_ray_returns).all(axis=0)
+    frac = (side_through >= params.min_free_fraction * np.maximum(side_total, 1)).all(axis=0)
+    return np.asarray(enough & frac), np.asarray(enough & (reach >= 0.5 * np.maximum(total_all, 1)))
+
+
+@dataclass(frozen=True, eq=False)
+class _Rows:
+    """B's lines near each query: per query (Q) and row offset (2J + 1) whether a line is there,
+    where it is along x, and whether its rays passed beyond / reached the query."""
+
+    line: NDArray[np.bool_]
+    x_m: NDArray[np.float64]
+    free: NDArray[np.bool_]
+    total: NDArray[np.float64]
+    reach: NDArray[np.float64]
+
+
+def _rows(
+    queries: NDArray[np.float64],
+    tol_m: NDArray[np.float64],
+    image: RangeImage,
+    params: FreeSpaceParams,
+    reach_rows: int,
+    extra_window_rad: NDArray[np.float64] | None,
+) -> _Rows:
+    theta, rng = polar(queries, image.axis_yz_m)
+    n_x, n_a = image.counts.shape
+    ix = np.floor((queries[:, 0] - image.x0_m) / image.bin_x_m).astype(np.int64)
+    ia = np.floor((theta + np.pi) / image.bin_angle_rad).astype(np.int64)
+    wa = _window_bins(queries, image, params, extra_window_rad)
+    w_max = int(wa.max()) if len(queries) else 1
+    q, J = len(queries), reach_rows
+    total = np.zeros((q, 2 * J + 1))
+    through = np.zeros((q, 2 * J + 1))
+    reach = np.zeros((q, 2 * J + 1))
+    xsum = np.zeros((q, 2 * J + 1))
+    for da in range(-w_max, w_max + 1):
+        use = np.abs(da) <= wa
+        ja = (ia + da) % n_a
+        for k, dj in enumerate(range(-J, J + 1)):
+            jx = ix + dj
+            ok = use & (jx >= 0) & (jx < n_x)
+            jxc = np.clip(jx, 0, n_x - 1)
+            c = np.where(ok, image.counts[jxc, ja], 0).astype(np.float64)
+            if not c.any():
+                continue
+            m = image.mean_range_m[jxc, ja].astype(np.float64)
+            mx = np.nan_to_num(image.mean_x_m[jxc, ja].astype(np.float64))
+            total[:, k] += c
+            through[:, k] += np.where(c > 0, np.where(m > rng + tol_m, c, 0.0), 0.0)
+            reach[:, k] += np.where(c > 0, np.where(m > rng - tol_m, c, 0.0), 0.0)
+            xsum[:, k] += c * mx
+    line = total >= params.min_ray_returns
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = np.where(line, xsum / total, np.nan)
+        free = line & (through >= params.min_free_fraction * total)
+    return _Rows(line, x, free, total, reach)
+
+
+def free_space_test(
+    queries: NDArray[np.float64],
+    tol_m: NDArray[np.float64],
+    bound_m: NDArray[np.float64] | float,
+    image: RangeImage,
+    params: FreeSpaceParams,
+    *,
+    extra_window_rad: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """(in_free_space, visible) per query (Q, 3) against B's image (module docstring).
+
+    tol_m (Q,): the tolerance along the ray; bound_m (Q,) or scalar: the along-track bound;
+    extra_window_rad (Q,): widening of the angle window (the axis's uncertainty). visible: B
+    had a line on each side whose rays reached the query (occlusion-free)."""
+    q = len(queries)
+    bound = np.broadcast_to(np.asarray(bound_m, dtype=np.float64), (q,))
+    if q == 0:
+        return np.zeros(0, bool), np.zeros(0, bool)
+    wa = _window_bins(queries, image, params, extra_window_rad)
+    # Fast first: the bracketing lines alone; what passes is tested over its whole bound.
+    changed, visible = _bracket_test(queries, tol_m, image, params, wa)
+    cand = np.flatnonzero(changed)
+    if len(cand):
+        sub = None if extra_window_rad is None else np.broadcast_to(extra_window_rad, (q,))[cand]
+        changed[cand] = _spanning_test(queries[cand], tol_m[cand], bound[cand], image, params, sub)
+    return changed, visible
+
+
+def _window_bins(
+    queries: NDArray[np.float64],
+    image: RangeImage,
+    params: FreeSpaceParams,
+    extra_window_rad: NDArray[np.float64] | None,
+) -> NDArray[np.int64]:
+    half = np.deg2rad(params.window_angle_deg) + (
+        0.0 if extra_window_rad is None else extra_window_rad
+    )
+    wa = np.maximum(1, np.rint(half / image.bin_angle_rad)).astype(np.int64)
+    return np.asarray(np.broadcast_to(wa, (len(queries),)))
+
+
+def _spanning_test(
+    queries: NDArray[np.float64],
+    tol_m: NDArray[np.float64],
+    bound: NDArray[np.float64],
+    image: RangeImage,
+    params: FreeSpaceParams,
+    extra_window_rad: NDArray[np.float64] | None,
+) -> NDArray[np.bool_]:
+    """Every line of B over [x - bound, x + bound] and the one beyond each end passed beyond."""
+    J = int(np.ceil((float(bound.max()) + params.max_line_gap_m) / image.bin_x_m)) + 1
+    rows = _rows(queries, tol_m, image, params, J, extra_window_rad)
+    x = queries[:, 0][:, None]
+    xs = rows.x_m
+    b = bound[:, None]
+    lo_side = rows.line & (xs <= x - b)
+    hi_side = rows.line & (xs >= x + b)
+    # The last line at or before x - b and the first at or after x + b.
+    cols = np.arange(2 * J + 1)[None, :]
+    first_lo = np.where(lo_side, cols, -1).max(axis=1)
+    last_hi = np.where(hi_side, cols, 2 * J + 1).min(axis=1)
+    found = (first_lo >= 0) & (last_hi <= 2 * J)
+    span = found[:, None] & (cols >= first_lo[:, None]) & (cols <= last_hi[:, None])
+    in_span = span & rows.line
+    all_free = ~np.any(in_span & ~rows.free, axis=1)
+    # No gap between consecutive lines of the span wider than the limit.
+    xs_span = np.where(in_span, xs, np.nan)
+    order = np.sort(xs_span, axis=1)
+    with np.errstate(invalid="ignore"):
+        gaps = np.diff(order, axis=1)
+    widest = np.nanmax(np.where(np.isfinite(gaps), gaps, -np.inf), axis=1)
+    return np.asarray(found & all_free & (widest <= params.max_line_gap_m))

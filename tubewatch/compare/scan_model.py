@@ -1,0 +1,73 @@
+"""One scan as the comparison's stages see it, built once and shared (py4dgeo's Epoch).
+
+Registration needs the reference's plane map; detection needs both scans' plane maps, range
+images about their own axes, noise and line spacing; objects need the line spacing. Each is
+computed once per scan here instead of in every stage.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tubewatch.compare.free_space import FreeSpaceParams, RangeImage, bin_x_for, build_range_image
+from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes
+from tubewatch.scan.geometry import ScannerGeometry
+from tubewatch.scan.lines import estimate_line_spacing
+
+
+@dataclass(frozen=True, eq=False)
+class ScanModel:
+    """points: (N, 3) float64, metres, in the comparison's frame (the reference's local frame);
+    geometry: the scanner's axis in that frame; planes: the plane map (voxels of
+    ``plane_voxel_m`` with covariances); noise_sigma_m: the sensor's noise along surface
+    normals; line_spacing_m: the distance between scan lines along x."""
+
+    points: NDArray[np.float64]
+    geometry: ScannerGeometry
+    planes: VoxelMap
+    noise_sigma_m: float
+    line_spacing_m: float
+    _images: dict = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def build(
+        cls,
+        points: NDArray[np.floating],
+        geometry: ScannerGeometry,
+        plane_voxel_m: float,
+        *,
+        planes: VoxelMap | None = None,
+    ) -> ScanModel:
+        pts = np.asarray(points, dtype=np.float64)
+        vmap = (
+            planes
+            if planes is not None
+            else build_voxel_map(pts, plane_voxel_m, with_covariance=True)
+        )
+        return cls(pts, geometry, vmap, noise_sigma(vmap), estimate_line_spacing(pts))
+
+    @property
+    def axis_yz_m(self) -> tuple[float, float]:
+        return self.geometry.axis_yz_m
+
+    def range_image(self, x0_m: float, x1_m: float, params: FreeSpaceParams) -> RangeImage:
+        """The scan's range image about its axis over [x0_m, x1_m) (cached)."""
+        key = (round(x0_m, 6), round(x1_m, 6), params)
+        if key not in self._images:
+            bin_x = bin_x_for(self.line_spacing_m, params)
+            self._images[key] = build_range_image(
+                self.points, self.axis_yz_m, params, x0_m, x1_m, bin_x
+            )
+        return self._images[key]
+
+
+def noise_sigma(vmap: VoxelMap) -> float:
+    """Robust sensor noise: the median spread of well-filled voxels along their normal."""
+    planes = fit_planes(vmap, min_points=4)
+    sel = planes.well_defined & (vmap.counts >= 10)
+    if not sel.any():
+        return 0.01
+    return float(np.median(planes.sigma_m[sel]))
