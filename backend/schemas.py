@@ -7,9 +7,17 @@ bbox) are segment-local, in the reference scan's frame; ``chainage_m`` is tube c
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    AfterValidator,
+    AliasChoices,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    model_validator,
+)
 
 from tubewatch.scan.geometry import ScannerGeometry, SensorSpec
 
@@ -17,6 +25,59 @@ Role = Literal["mover", "operator", "admin"]
 ScanKind = Literal["reference", "comparison"]
 JobStatus = Literal["queued", "running", "done", "failed"]
 ReviewStatus = Literal["new", "acknowledged", "false_positive", "resolved"]
+
+# --- the bounds of every value a client sends -------------------------------------------
+
+MAX_ID = 2**63 - 1
+"""Ids are the database's 64-bit integers: anything above is refused before it reaches it."""
+MAX_CHAINAGE_M = 1.0e7
+"""10,000 km: beyond any tube, and small enough that lengths stay finite and exact to 1 mm."""
+MIN_THRESHOLD_M, MAX_THRESHOLD_M = 0.005, 0.5
+"""The change threshold a client may ask for (below 5 mm is the scanner's noise)."""
+
+
+def _no_control_characters(text: str) -> str:
+    if any(ord(c) < 32 or ord(c) == 127 for c in text):
+        raise ValueError("control characters (NUL, newline, tab, ...) are not allowed in a name")
+    return text
+
+
+def _no_nul(text: str) -> str:
+    if "\x00" in text:
+        raise ValueError("NUL characters are not allowed")
+    return text
+
+
+DbId = Annotated[int, Field(ge=1, le=MAX_ID)]
+Name = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, min_length=1, max_length=200),
+    AfterValidator(_no_control_characters),
+]
+"""A name: trimmed first, then checked (so "   " is refused), one line, no NUL."""
+OptionalName = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, max_length=200),
+    AfterValidator(_no_control_characters),
+]
+Text = Annotated[str, Field(max_length=10_000), AfterValidator(_no_nul)]
+"""Free text (descriptions, notes): any line breaks, no NUL (PostgreSQL cannot store it)."""
+Chainage = Annotated[float, Field(ge=-MAX_CHAINAGE_M, le=MAX_CHAINAGE_M, allow_inf_nan=False)]
+ThresholdM = Annotated[
+    float,
+    Field(
+        ge=MIN_THRESHOLD_M,
+        le=MAX_THRESHOLD_M,
+        allow_inf_nan=False,
+        description=f"Change threshold, metres ({MIN_THRESHOLD_M} to {MAX_THRESHOLD_M}).",
+    ),
+]
+
+
+class _Request(BaseModel):
+    """A request body: finite floats only (the JSON reader refuses NaN and Infinity too)."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
 
 
 class _Public(BaseModel):
@@ -30,9 +91,9 @@ class Message(BaseModel):
 # --- tokens -----------------------------------------------------------------------------
 
 
-class TokenCreate(BaseModel):
+class TokenCreate(_Request):
     role: Role
-    name: str = Field(default="", max_length=200)
+    name: OptionalName = ""
 
 
 class TokenPublic(_Public):
@@ -56,9 +117,9 @@ class TokensPublic(BaseModel):
 # --- tubes and segments -----------------------------------------------------------------
 
 
-class TubeCreate(BaseModel):
-    name: str = Field(min_length=1, max_length=200)
-    description: str = Field(default="", max_length=10_000)
+class TubeCreate(_Request):
+    name: Name
+    description: Text = ""
 
 
 class TubePublic(_Public):
@@ -74,10 +135,10 @@ class TubesPublic(BaseModel):
     count: int
 
 
-class SegmentCreate(BaseModel):
-    name: str = Field(min_length=1, max_length=200)
-    chainage_start_m: float = Field(allow_inf_nan=False)
-    chainage_end_m: float = Field(allow_inf_nan=False)
+class SegmentCreate(_Request):
+    name: Name
+    chainage_start_m: Chainage
+    chainage_end_m: Chainage
 
     @model_validator(mode="after")
     def _ordered(self) -> SegmentCreate:
@@ -89,8 +150,8 @@ class SegmentCreate(BaseModel):
         return self
 
 
-class SegmentReference(BaseModel):
-    scan_id: int
+class SegmentReference(_Request):
+    scan_id: DbId
 
 
 class SegmentPublic(_Public):
@@ -125,23 +186,23 @@ class TubeInfoPublic(BaseModel):
 # --- movers -----------------------------------------------------------------------------
 
 
-class MoverCreate(BaseModel):
+class MoverCreate(_Request):
     """A rail mover and its scanner: ``sensor`` needs ``axis_yz_m`` (or ``T_body_sensor``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    name: str = Field(min_length=1, max_length=200)
-    description: str = Field(default="", max_length=10_000)
+    name: Name
+    description: Text = ""
     sensor: SensorSpec
 
 
-class MoverUpdate(BaseModel):
+class MoverUpdate(_Request):
     """Fields to change; ``sensor`` replaces the whole sensor (scans keep what they stored)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    name: str | None = Field(default=None, min_length=1, max_length=200)
-    description: str | None = Field(default=None, max_length=10_000)
+    name: Name | None = None
+    description: Text | None = None
     sensor: SensorSpec | None = None
 
 
@@ -196,14 +257,44 @@ class ScansPublic(BaseModel):
 # --- comparisons and anomalies ----------------------------------------------------------
 
 
-class ComparisonCreate(BaseModel):
-    scan_id: int
-    threshold_m: float | None = Field(default=None, gt=0, le=10, allow_inf_nan=False)
-    reference_scan_id: int | None = Field(
+Coordinate = Annotated[float, Field(ge=-10.0, le=10.0, allow_inf_nan=False)]
+
+
+class EnvelopeRequest(_Request):
+    """The vehicle's clearance envelope: a circle in the cross-section, segment frame."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    centre_yz_m: tuple[Coordinate, Coordinate] = (0.0, 0.0)
+    radius_m: float = Field(default=1.0, ge=0.05, le=5.0, allow_inf_nan=False)
+
+
+class TubeRequest(_Request):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    envelope: EnvelopeRequest | None = None
+
+
+class ComparisonParams(_Request):
+    """The comparison parameters a client may set; every other one is the server's (stored
+    with the comparison as ``params``, so a result can be reproduced)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    threshold_m: ThresholdM | None = None
+    tube: TubeRequest | None = Field(
+        default=None, description="tube.envelope: check the vehicle envelope's clearance."
+    )
+
+
+class ComparisonCreate(_Request):
+    scan_id: DbId
+    threshold_m: ThresholdM | None = None
+    reference_scan_id: DbId | None = Field(
         default=None, description="Defaults to the segment's current reference scan."
     )
-    params: dict[str, Any] | None = Field(
-        default=None, description="PipelineParams as JSON; threshold_m, when given, wins."
+    params: ComparisonParams | None = Field(
+        default=None, description="threshold_m and tube.envelope; the top-level threshold_m wins."
     )
 
 
@@ -295,14 +386,14 @@ class AnomaliesPublic(BaseModel):
     count: int
 
 
-class AnomalyReview(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class AnomalyReview(_Request):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     review_status: ReviewStatus = Field(
         validation_alias=AliasChoices("status", "review_status"),
         description="new | acknowledged | false_positive | resolved",
     )
-    note: str = Field(default="", max_length=10_000)
+    note: Text = ""
 
 
 # --- viewer links and reports ----------------------------------------------------------

@@ -245,30 +245,34 @@ def register_endpoint(
 
     Returns (endpoint, secret), the secret generated when none was given.
     """
-    from backend.alarms.webhooks import (
-        UnsafeWebhookURL,
-        check_url,
-        generate_secret,
-        parse_allowed_hosts,
-    )
+    from backend.alarms.webhooks import generate_secret
     from backend.alarms.webhooks.signing import secret_key
 
-    try:
-        target = check_url(url, parse_allowed_hosts(allowed_hosts), resolve_timeout_s=5.0)
-    except UnsafeWebhookURL as exc:
-        raise ServiceError(422, f"webhook URL refused: {exc.reason}") from exc
+    checked = checked_url(url, allowed_hosts)
     secret = secret or generate_secret()
     try:
         secret_key(secret)
     except ValueError as exc:
-        raise ServiceError(422, f"webhook secret refused: {exc}") from exc
+        raise ServiceError(422, f"webhook secret refused: {exc}", problem="bad-secret") from exc
     endpoint = WebhookEndpoint(
-        url=target.url, secret=secret, events=sorted(set(events)), description=description,
+        url=checked, secret=secret, events=sorted(set(events)), description=description,
         enabled=True, created_by_token_id=token.id,
     )  # fmt: skip
     session.add(endpoint)
     session.flush()
     return endpoint, secret
+
+
+def checked_url(url: str, allowed_hosts: str) -> str:
+    """A webhook URL as the SSRF guard parsed it; 422 naming why the guard refuses it."""
+    from backend.alarms.webhooks import UnsafeWebhookURL, check_url, parse_allowed_hosts
+
+    try:
+        return check_url(url, parse_allowed_hosts(allowed_hosts), resolve_timeout_s=5.0).url
+    except UnsafeWebhookURL as exc:
+        raise ServiceError(
+            422, f"webhook URL refused: {exc.reason}", problem="webhook-url-refused"
+        ) from exc
 
 
 def set_endpoint_enabled(session: Session, endpoint: WebhookEndpoint, enabled: bool) -> None:

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from backend.schemas import Text
 
 EventName = Literal["alarm.raised", "alarm.cleared", "comparison.failed"]
 
@@ -20,11 +22,13 @@ class _Public(BaseModel):
 class AlarmRuleCreate(BaseModel):
     """Thresholds in metres; an anomaly in the vehicle envelope is critical regardless."""
 
-    warning_deviation_m: float = Field(default=0.05, gt=0, allow_inf_nan=False)
-    critical_deviation_m: float = Field(default=0.20, gt=0, allow_inf_nan=False)
-    warning_size_m: float = Field(default=0.25, gt=0, allow_inf_nan=False)
-    critical_size_m: float = Field(default=1.0, gt=0, allow_inf_nan=False)
-    min_points: int = Field(default=30, ge=0)
+    model_config = ConfigDict(allow_inf_nan=False)
+
+    warning_deviation_m: float = Field(default=0.05, gt=0, le=100.0, allow_inf_nan=False)
+    critical_deviation_m: float = Field(default=0.20, gt=0, le=100.0, allow_inf_nan=False)
+    warning_size_m: float = Field(default=0.25, gt=0, le=1000.0, allow_inf_nan=False)
+    critical_size_m: float = Field(default=1.0, gt=0, le=1000.0, allow_inf_nan=False)
+    min_points: int = Field(default=30, ge=0, le=2**31 - 1)
 
     @model_validator(mode="after")
     def _ordered(self) -> AlarmRuleCreate:
@@ -74,24 +78,33 @@ class AlarmsPublic(BaseModel):
 
 
 class AlarmAcknowledge(BaseModel):
-    note: str = Field(default="", max_length=10_000)
+    note: Text = ""
 
 
 # --- webhook endpoints ------------------------------------------------------------------
 
 
+WebhookURL = Annotated[str, Field(min_length=1, max_length=2000)]
+Events = Annotated[list[EventName], Field(min_length=1, max_length=10)]
+
+
 class WebhookCreate(BaseModel):
-    url: str = Field(min_length=1, max_length=2000)
+    url: WebhookURL
     secret: str | None = Field(
-        default=None, description="whsec_<base64 of 24-64 bytes>; generated when omitted."
+        default=None,
+        max_length=200,
+        description="whsec_<base64 of 24-64 bytes>; generated when omitted.",
     )
-    events: list[EventName] = Field(min_length=1)
-    description: str = Field(default="", max_length=10_000)
+    events: Events
+    description: Text = ""
 
 
 class WebhookUpdate(BaseModel):
+    url: WebhookURL | None = Field(
+        default=None, description="A new receiver, checked by the SSRF guard as at registration."
+    )
     enabled: bool | None = None
-    events: list[EventName] | None = Field(default=None, min_length=1)
+    events: Events | None = None
 
 
 class WebhookPublic(_Public):

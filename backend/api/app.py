@@ -1,7 +1,8 @@
 """The FastAPI application (OpenAPI at /docs). ``create_app(settings)`` builds one.
 
 Per app, in ``app.state``: ``ctx`` (the :class:`ServiceContext`) and ``runs`` (the mover runs
-its stream holds). Every :class:`ServiceError` becomes ``{"detail": ...}`` with its status. The
+its stream holds). Every error is an ``application/problem+json`` answer (``problems``); every
+answer carries the security headers and HEAD is served for every GET (``edge``). The
 operators' dashboard page (``frontend/static``) is served at /dashboard/ as plain files.
 """
 
@@ -11,30 +12,23 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import tubewatch
+from backend.api.edge import SecurityHeaders
+from backend.api.problems import install_problem_handlers
 from backend.api.routes import api_router
 from backend.core.context import ServiceContext
 from backend.core.db import ensure_migrated
-from backend.core.errors import ServiceError
 from backend.core.settings import Settings, get_settings
 from backend.services.stream import RunRegistry
+from backend.services.uploads import sweep_temp_files
 
 STATIC_DIR = Path(__file__).resolve().parents[2] / "frontend" / "static"
-PAGE_HEADERS = [
-    (
-        b"content-security-policy",
-        b"default-src 'self'; img-src 'self' data: blob:; "
-        b"frame-src http: https:; object-src 'none'; base-uri 'none'; form-action 'self'",
-    ),
-    (b"x-content-type-options", b"nosniff"),
-    (b"referrer-policy", b"no-referrer"),
-    (b"cache-control", b"no-cache"),
-]
+PAGE_HEADERS = [(b"cache-control", b"no-cache")]
+"""The dashboard's own; its policy and the other security headers are SecurityHeaders'."""
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -49,6 +43,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         except Exception:
             ctx.close()
             raise
+        sweep_temp_files(ctx.storage, settings.tmp_max_age_s)
         app.state.ctx = ctx
         app.state.runs = RunRegistry()
         yield
@@ -64,10 +59,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
 
-    @app.exception_handler(ServiceError)
-    async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
-
+    install_problem_handlers(app)
+    app.add_middleware(SecurityHeaders)
     app.include_router(api_router)
     static = StaticFiles(directory=STATIC_DIR, html=True, check_dir=False)
     app.mount("/dashboard", _WithHeaders(static, PAGE_HEADERS), name="dashboard")

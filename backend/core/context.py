@@ -15,6 +15,7 @@ from backend.core.broker import make_celery
 from backend.core.db import make_engine, make_sessionmaker
 from backend.core.settings import Settings
 from backend.core.storage import Storage
+from backend.core.throttle import Limiter
 
 
 @dataclass
@@ -34,5 +35,12 @@ class ServiceContext:
         """The task producer (made on first use: a worker process needs none)."""
         return make_celery(self.settings, main="tubewatch-api")
 
+    @cached_property
+    def limiter(self) -> Limiter:
+        """Rate-limit counters, shared through Redis when the deployment has one."""
+        return Limiter(self.settings.redis_url, self.settings.redis_key_prefix)
+
     def close(self) -> None:
+        if "limiter" in self.__dict__:
+            self.limiter.close()
         self.engine.dispose()

@@ -11,6 +11,7 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
+from urllib.parse import urlsplit
 
 from pydantic import AliasChoices, Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -43,14 +44,43 @@ class Settings(BaseSettings):
 
     auto_migrate: bool = False
     """Run ``alembic upgrade head`` at start-up instead of refusing an unmigrated database."""
-    max_upload_bytes: int = 512 * 1024 * 1024
+    max_upload_bytes: int = Field(default=512 * 1024 * 1024, ge=1024)
     upload_chunk_bytes: int = 1024 * 1024
     auto_compare: bool = True
     """Queue a comparison by itself when a comparison scan reaches a segment with a reference."""
-    default_threshold_m: float = 0.02
+    default_threshold_m: float = Field(default=0.02, ge=0.005, le=0.5)
 
-    task_time_limit_s: int = 3 * 3600
-    """Hard limit of one comparison; the Redis visibility timeout is set above it."""
+    # --- what one request may send (every other bound is in backend.schemas) -------------
+    max_json_bytes: int = Field(default=1024 * 1024, ge=1024)
+    """Largest JSON body; a larger one is 413 before it is parsed."""
+    body_min_bytes_per_s: float = Field(default=64 * 1024, gt=0)
+    """A body (upload or JSON) must arrive at least this fast on average, after the grace."""
+    body_grace_s: float = Field(default=10.0, gt=0)
+    body_idle_timeout_s: float = Field(default=30.0, gt=0)
+    """No byte of a body for this long: 408."""
+    tmp_max_age_s: float = Field(default=3600.0, gt=0)
+    """Temp files older than this (left by a killed process) are removed at start-up."""
+
+    # --- throttles and quotas, per client address and per token ---------------------------
+    auth_failures_per_minute: int = Field(default=30, ge=1)
+    """Bad tokens from one address within a minute before it gets 429 for the rest of it."""
+    token_requests_per_minute: int = Field(default=1200, ge=1)
+    uploads_per_token_per_hour: int = Field(default=1000, ge=1)
+    upload_bytes_per_token_per_day: int = Field(default=200 * 1024**3, ge=1)
+    comparisons_per_token_per_hour: int = Field(default=600, ge=1)
+    """Comparisons a token may request over the API (those an upload queues do not count)."""
+    runs_per_token_per_day: int = Field(default=500, ge=1)
+    """Mover runs (streams and bags) a token may start."""
+
+    task_time_limit_s: int = Field(default=1800, ge=1)
+    """Time budget of one comparison: past it the job is stopped and marked failed with the
+    reason, and the worker goes on with the next one."""
+    task_kill_grace_s: int = Field(default=60, ge=1)
+    """After the budget, how long the comparison may take to stop before its process is
+    killed (the core's native code does not see the soft limit until it returns)."""
+    requeue_queued_after_s: float = Field(default=120.0, gt=0)
+    """A job still queued after this is sent again (its message may have been lost with a
+    broker restart); a duplicate message is harmless."""
     task_max_retries: int = 5
     task_retry_backoff_s: float = 2.0
     heartbeat_interval_s: float = 5.0
@@ -76,7 +106,8 @@ class Settings(BaseSettings):
     """A message sent to the queue but not attempted within this is sent again."""
 
     viewer_url: str | None = None
-    """Public base URL of ``tubewatch viewer``; default: the API's host name, port 8080."""
+    """Public base URL of ``tubewatch viewer``; default: ``public_url``'s host, port 8080
+    (never the Host header of a request)."""
     viewer_secret: str | None = Field(default=None, min_length=32)
     """HMAC key of viewer links; default: generated once into the data directory."""
     viewer_link_ttl_s: int = Field(default=600, ge=10, le=24 * 3600)
@@ -132,7 +163,17 @@ class Settings(BaseSettings):
     @property
     def redis_visibility_timeout_s(self) -> int:
         """Above the longest task, so Redis never hands a running job to a second worker."""
-        return int(self.task_time_limit_s * 1.5) + 600
+        return int((self.task_time_limit_s + self.task_kill_grace_s) * 1.5) + 600
+
+    @property
+    def viewer_base_url(self) -> str:
+        """Where viewer links point: ``viewer_url``, else ``public_url``'s host on port 8080."""
+        if self.viewer_url:
+            return self.viewer_url.rstrip("/")
+        public = urlsplit(self.public_url)
+        host = public.hostname or "localhost"
+        host = f"[{host}]" if ":" in host else host
+        return f"{public.scheme or 'http'}://{host}:8080"
 
 
 @lru_cache

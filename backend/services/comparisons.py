@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import sqlalchemy as sa
-from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
 from backend.core.broker import send_comparison
@@ -16,24 +15,28 @@ from backend.core.context import ServiceContext
 from backend.core.db import get_or_404
 from backend.core.errors import ServiceError
 from backend.models import Anomaly, ApiToken, Artefact, Comparison, Scan, Segment, utcnow
-from backend.schemas import AnomalyPublic, AnomalyReview, ComparisonPublic
+from backend.schemas import AnomalyPublic, AnomalyReview, ComparisonParams, ComparisonPublic
 
 log = logging.getLogger(__name__)
 
 
-def pipeline_params(threshold_m: float | None, params: dict[str, Any] | None) -> dict[str, Any]:
-    """Validated PipelineParams as stored JSON (defaults from the core, threshold applied)."""
+def pipeline_params(threshold_m: float | None, params: ComparisonParams | None) -> dict[str, Any]:
+    """The core's PipelineParams as stored JSON: its defaults, with what the client may set
+    (``threshold_m``, the vehicle envelope) applied."""
     from tubewatch.compare.pipeline import PipelineParams
+    from tubewatch.compare.tube import EnvelopeParams
 
-    try:
-        validated = PipelineParams.model_validate(params or {})
-    except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc']) or 'params'}: {e['msg']}" for e in exc.errors()
-        )
-        raise ServiceError(422, f"invalid pipeline parameters: {problems}") from exc
+    validated = PipelineParams()
+    if threshold_m is None and params is not None:
+        threshold_m = params.threshold_m
     if threshold_m is not None:
         validated = validated.with_threshold(threshold_m)
+    envelope = params.tube.envelope if params and params.tube else None
+    if envelope is not None:
+        tube = validated.tube.model_copy(
+            update={"envelope": EnvelopeParams(**envelope.model_dump())}
+        )
+        validated = validated.model_copy(update={"tube": tube})
     return validated.model_dump(mode="json")
 
 
@@ -43,7 +46,7 @@ def new_comparison(
     segment: Segment,
     scan: Scan,
     threshold_m: float | None,
-    params: dict[str, Any] | None,
+    params: ComparisonParams | None,
     *,
     trigger: str,
     token: ApiToken,
@@ -64,7 +67,7 @@ def new_comparison(
         raise ServiceError(
             422, f"scan {reference.id} belongs to segment {reference.segment_id}, not {segment.id}"
         )
-    if threshold_m is None and not (params and "threshold_m" in params):
+    if threshold_m is None and not (params and params.threshold_m is not None):
         threshold_m = ctx.settings.default_threshold_m
     stored = pipeline_params(threshold_m, params)
     comparison = Comparison(

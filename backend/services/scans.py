@@ -18,6 +18,7 @@ import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
 from backend.core.context import ServiceContext
+from backend.core.errors import ServiceError
 from backend.models import ApiToken, Comparison, Scan, Segment
 from backend.schemas import ScanPublic, ScanUploadPublic
 from backend.services.comparisons import comparison_public, new_comparison
@@ -98,6 +99,16 @@ def add_scan(
         return AddedScan(answer, None)
 
     kind = meta.kind
+    if kind == "reference" and segment.reference_scan_id is not None and token.role != "admin":
+        # A changed state must not silently become the baseline: replacing it is an admin's
+        # decision, as PUT /segments/{id}/reference is.
+        raise ServiceError(
+            409,
+            f"segment {segment.id} has a reference scan ({segment.reference_scan_id}) already; "
+            f"a {token.role} token may not replace it: upload with kind=comparison (or auto), "
+            f"or ask an admin to change it with PUT /api/v1/segments/{segment.id}/reference",
+            problem="reference-exists",
+        )
     if kind == "auto":
         kind = "comparison" if segment.reference_scan_id is not None else "reference"
     suffix = "." + file.info.format

@@ -31,7 +31,7 @@ from collections import deque
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -483,6 +483,10 @@ class RunRegistry:
                 f"run {header.run_id} is known with a different header "
                 f"(tube {state['header']['tube_id']!r}); use a new run id",
             )
+        if state is not None:
+            check_run_owner(state, header.run_id, token_id)
+        else:
+            check_run_quota(ctx, token_id)
         journal = directory / "journal.bin"
         journal_size = journal.stat().st_size if journal.exists() else 0
         with self._guard:
@@ -497,6 +501,7 @@ class RunRegistry:
                 "tube_id": tube_id,
                 "started_at": _now(),
                 "source": header.source,
+                "token_id": token_id,
                 "segments": {},
             }
         run = RunIngest(ctx, header, tube_id, token_id, segments, state, self.storer)
@@ -510,6 +515,40 @@ class RunRegistry:
         """Drop a finished run from memory (its files stay)."""
         with self._guard:
             self._runs.pop((ctx.storage.root, run_id), None)
+
+
+def check_run_owner(state: dict[str, Any], run_id: str, token_id: int | None) -> None:
+    """A run goes on only with the token that started it (runs before this rule have none)."""
+    owner = state.get("token_id")
+    if owner is not None and owner != token_id:
+        raise StreamRefusedError(
+            ErrorCode.RUN_MISMATCH,
+            f"run {run_id} was started with another token; a run continues only with the "
+            "token that started it (use a new run id)",
+        )
+
+
+def runs_started_since(ctx: ServiceContext, token_id: int | None, since: datetime) -> int:
+    """How many runs ``token_id`` started at or after ``since`` (from the runs' state files)."""
+    cutoff = since.isoformat()
+    return sum(
+        1
+        for s in list_run_states(ctx)
+        if s.get("token_id") == token_id and str(s.get("started_at", "")) >= cutoff
+    )
+
+
+def check_run_quota(ctx: ServiceContext, token_id: int | None) -> None:
+    """Refuse a new run when the token has started its day's worth already."""
+    limit = ctx.settings.runs_per_token_per_day
+    if token_id is None:
+        return
+    started = runs_started_since(ctx, token_id, datetime.now(UTC) - timedelta(days=1))
+    if started >= limit:
+        raise StreamRefusedError(
+            ErrorCode.RATE_LIMITED,
+            f"this token has started {started} runs in the last 24 h; the quota is {limit}",
+        )
 
 
 def _tube_segments(
@@ -547,8 +586,10 @@ def read_bag(path: Path, tube_id: int, filename: str) -> tuple[RosbagRun, RunHea
     try:
         bag = read_rosbag(path)
         header = header_for_rosbag(bag, tube_id=str(tube_id), source=f"rosbag:{filename}")
-    except (RosbagError, ValueError) as err:
-        raise ServiceError(422, f"not a usable ROS bag: {err}") from err
+    except (RosbagError, ValueError, OSError) as err:
+        # The reader names the file it read: say the client's name, not the server's path.
+        reason = str(err).replace(str(path), filename).replace(str(path.parent), "")[:500]
+        raise ServiceError(422, f"not a usable ROS bag: {reason}", problem="bad-bag") from err
     return bag, header
 
 

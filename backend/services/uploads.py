@@ -8,8 +8,12 @@ the form's text fields into a typed :class:`backend.services.scans.ScanMeta`.
 
 from __future__ import annotations
 
+import asyncio
+import errno
 import hashlib
 import json
+import time
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -23,10 +27,16 @@ from starlette.requests import ClientDisconnect, Request
 
 from backend.core.context import ServiceContext
 from backend.core.errors import ServiceError
+from backend.core.settings import Settings
 from backend.core.storage import Storage
 from backend.models import ApiToken, Segment
 from backend.services.movers import mover_geometry
-from backend.services.scanfiles import ScanFileError, check_suffix, inspect_scan
+from backend.services.scanfiles import (
+    SUPPORTED_SUFFIXES,
+    ScanFileError,
+    check_suffix,
+    inspect_scan,
+)
 from backend.services.scans import AddedScan, ScanFile, ScanMeta, UploadKind, add_scan
 
 if TYPE_CHECKING:
@@ -35,6 +45,103 @@ if TYPE_CHECKING:
 MAX_FIELD_BYTES = 64 * 1024
 MAX_FIELDS = 32
 BUFFER_BYTES = 1024 * 1024
+MAX_FILENAME_CHARS = 255
+KNOWN_SUFFIXES = (*SUPPORTED_SUFFIXES, ".bag", ".mcap", ".db3")
+"""Suffixes a temp file may carry (the readers go by it); any other upload is refused later,
+by name, and its temp file has none: a file name never becomes part of a path."""
+
+
+def disk_full(exc: OSError) -> ServiceError:
+    """The answer when the data directory's file system is full (or over quota)."""
+    return ServiceError(
+        507,
+        "the server's data directory is full: nothing was stored; try again when space "
+        "has been freed",
+        problem="storage-full",
+    )
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
+def sweep_temp_files(storage: Storage, max_age_s: float) -> int:
+    """Remove temp files not touched for ``max_age_s`` (a process killed mid-upload leaves its
+    temp file; a live upload writes to its own all the time). Returns how many went."""
+    cutoff = time.time() - max_age_s
+    removed = 0
+    for path in storage.tmp_dir.iterdir():
+        try:
+            if path.is_file() and path.stat().st_mtime < cutoff:
+                path.unlink()
+                removed += 1
+        except FileNotFoundError:  # another process swept it first
+            continue
+    return removed
+
+
+def upload_filename(raw: bytes) -> str:
+    """The base name of an upload's file name; 422 for control characters or bad UTF-8."""
+    try:
+        name = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ServiceError(422, "the file name is not valid UTF-8", problem="bad-filename") from exc
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):
+        raise ServiceError(
+            422,
+            "the file name holds control characters (NUL, newline, ...)",
+            problem="bad-filename",
+        )
+    name = Path(name.replace("\\", "/")).name
+    if len(name) > MAX_FILENAME_CHARS:
+        raise ServiceError(
+            422,
+            f"the file name is longer than {MAX_FILENAME_CHARS} characters",
+            problem="bad-filename",
+        )
+    return name
+
+
+def temp_suffix(filename: str) -> str:
+    suffix = Path(filename).suffix.lower()
+    return suffix if suffix in KNOWN_SUFFIXES else ""
+
+
+async def timed_chunks(request: Request, settings: Settings) -> AsyncIterator[bytes]:
+    """The request body's chunks, refused with 408 when it comes too slowly.
+
+    After ``body_grace_s`` the body must have come at ``body_min_bytes_per_s`` on average, and
+    no wait for the next chunk may pass ``body_idle_timeout_s``: a client trickling a few bytes
+    at a time cannot hold a connection (and a temp file) open for ever.
+    """
+    chunks = request.stream().__aiter__()
+    started = time.monotonic()
+    received = 0
+    while True:
+        elapsed = time.monotonic() - started
+        allowed = settings.body_grace_s + received / settings.body_min_bytes_per_s - elapsed
+        wait = min(allowed, settings.body_idle_timeout_s)
+        if wait <= 0:
+            raise _too_slow(settings)
+        try:
+            chunk = await asyncio.wait_for(chunks.__anext__(), wait)
+        except StopAsyncIteration:
+            return
+        except TimeoutError as exc:
+            raise _too_slow(settings) from exc
+        received += len(chunk)
+        yield chunk
+
+
+def _too_slow(settings: Settings) -> ServiceError:
+    return ServiceError(
+        408,
+        "the request body came too slowly: after the first "
+        f"{settings.body_grace_s:g} s it must arrive at {settings.body_min_bytes_per_s:g} "
+        f"bytes/s or more, with no pause over {settings.body_idle_timeout_s:g} s",
+        problem="body-too-slow",
+        headers={"Connection": "close"},
+    )
 
 
 @dataclass
@@ -103,10 +210,8 @@ class _StreamingForm:
             if self._file is not None:
                 raise ServiceError(422, f"more than one {self.file_field!r} part in the upload")
             self._is_file = True
-            filename = options.get(b"filename", b"").decode("utf-8", "replace")
-            self.result.filename = Path(filename.replace("\\", "/")).name
-            suffix = Path(self.result.filename).suffix.lower()
-            self.result.temp_path = self.storage.temp_path(suffix)
+            self.result.filename = upload_filename(options.get(b"filename", b""))
+            self.result.temp_path = self.storage.temp_path(temp_suffix(self.result.filename))
             self._file = self.result.temp_path.open("wb")
         elif len(self.result.fields) >= MAX_FIELDS:
             raise ServiceError(422, f"too many form fields (at most {MAX_FIELDS})")
@@ -117,7 +222,7 @@ class _StreamingForm:
             assert self._file is not None
             self.result.size_bytes += len(chunk)
             if self.result.size_bytes > self.max_file_bytes:
-                raise ServiceError(422, _too_large(self.max_file_bytes))
+                raise ServiceError(413, _too_large(self.max_file_bytes), problem="too-large")
             self._digest.update(chunk)
             self._file.write(chunk)
         else:
@@ -148,17 +253,22 @@ def _too_large(limit: int) -> str:
 
 
 async def receive_upload(
-    request: Request, storage: Storage, *, max_file_bytes: int, file_field: str = "file"
+    request: Request, storage: Storage, settings: Settings, *, file_field: str = "file"
 ) -> ReceivedUpload:
     """Stream a multipart/form-data body to a temp file (removed again on any error)."""
+    max_file_bytes = settings.max_upload_bytes
     content_type, params = parse_options_header(request.headers.get("content-type"))
-    if content_type != b"multipart/form-data" or b"boundary" not in params:
+    if content_type != b"multipart/form-data":
         raise ServiceError(
-            422, "expected a multipart/form-data body with a 'file' part and a 'kind' field"
+            415,
+            "expected a multipart/form-data body with a 'file' part and a 'kind' field",
+            problem="unsupported-media-type",
         )
+    if b"boundary" not in params:
+        raise ServiceError(422, "malformed multipart body: the content type names no boundary")
     declared = request.headers.get("content-length")
     if declared and declared.isdigit() and int(declared) > max_file_bytes + MAX_FIELDS * 4096:
-        raise ServiceError(422, _too_large(max_file_bytes))
+        raise ServiceError(413, _too_large(max_file_bytes), problem="too-large")
 
     form = _StreamingForm(storage, file_field, max_file_bytes)
     try:
@@ -168,7 +278,7 @@ async def receive_upload(
     buffer = bytearray()
     try:
         try:
-            async for chunk in request.stream():
+            async for chunk in timed_chunks(request, settings):
                 buffer += chunk
                 if len(buffer) >= BUFFER_BYTES:
                     # Parsing, hashing and writing happen off the event loop.
@@ -180,7 +290,11 @@ async def receive_upload(
         except ClientDisconnect as exc:
             raise ServiceError(400, "the client disconnected before the upload finished") from exc
         except FormParserError as exc:
-            raise ServiceError(422, f"malformed multipart body: {exc}") from exc
+            raise ServiceError(422, f"malformed multipart body: {str(exc)[:200]}") from exc
+        except OSError as exc:
+            if is_disk_full(exc):
+                raise disk_full(exc) from exc
+            raise
         if not form.finished:
             raise ServiceError(422, "incomplete multipart body: the closing boundary is missing")
         if form.result.temp_path is None:
@@ -258,6 +372,11 @@ def ingest_upload(
             raise ScanFileError("the file is empty (0 bytes)")
         info = inspect_scan(upload.temp_path)
     except ScanFileError as exc:
-        raise ServiceError(422, str(exc)) from exc
+        raise ServiceError(422, str(exc), problem="bad-scan-file") from exc
     file = ScanFile(upload.temp_path, upload.filename, upload.sha256, upload.size_bytes, info)
-    return add_scan(ctx, session, segment, file, meta, token)
+    try:
+        return add_scan(ctx, session, segment, file, meta, token)
+    except OSError as exc:
+        if is_disk_full(exc):
+            raise disk_full(exc) from exc
+        raise

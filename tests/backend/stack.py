@@ -85,6 +85,11 @@ def _settings_env(settings: Settings) -> dict[str, str]:
     env["TUBEWATCH_RECOVERY_INTERVAL_S"] = str(settings.recovery_interval_s)
     env["TUBEWATCH_TASK_RETRY_BACKOFF_S"] = str(settings.task_retry_backoff_s)
     env["TUBEWATCH_MAX_UPLOAD_BYTES"] = str(settings.max_upload_bytes)
+    env["TUBEWATCH_AUTH_FAILURES_PER_MINUTE"] = str(settings.auth_failures_per_minute)
+    env["TUBEWATCH_TOKEN_REQUESTS_PER_MINUTE"] = str(settings.token_requests_per_minute)
+    env["TUBEWATCH_TASK_TIME_LIMIT_S"] = str(settings.task_time_limit_s)
+    env["TUBEWATCH_TASK_KILL_GRACE_S"] = str(settings.task_kill_grace_s)
+    env["TUBEWATCH_REQUEUE_QUEUED_AFTER_S"] = str(settings.requeue_queued_after_s)
     if settings.database_url:
         env["DATABASE_URL"] = settings.database_url
     if settings.redis_url:
@@ -100,6 +105,9 @@ TEST_TIMINGS = dict(
     recovery_interval_s=3.0,
     task_retry_backoff_s=0.5,
     max_upload_bytes=8 * 1024 * 1024,
+    # The suites send hundreds of bad tokens on purpose; the throttles have their own tests.
+    auth_failures_per_minute=1_000_000,
+    token_requests_per_minute=1_000_000,
 )
 
 

@@ -75,7 +75,8 @@ def test_bad_metadata_and_bodies_are_refused(
         assert r.status_code == 422 and words in r.json()["detail"], (extra, r.text)
     url = f"/api/v1/segments/{segment['id']}/scans"
     r = client.post(url, headers=auth(mover), json={"file": "x"})
-    assert r.status_code == 422 and "multipart/form-data" in r.json()["detail"]
+    assert r.status_code == 415 and "multipart/form-data" in r.json()["detail"]
+    assert r.json()["type"] == "urn:tubewatch:problem:unsupported-media-type"
     r = client.post(
         url, headers=auth(mover), data={"kind": "reference"}, files={"other": ("a", b"1")}
     )
@@ -102,7 +103,7 @@ def test_too_large_uploads_are_refused_while_streaming(
     big = b"\0" * (limit + 1)
     before = _stored(stack)
     r = upload(client, tokens["mover"], segment["id"], big, filename="big.pcd")
-    assert r.status_code == 422 and "too large" in r.json()["detail"], r.text
+    assert r.status_code == 413 and "too large" in r.json()["detail"], r.text
     assert str(limit) in r.json()["detail"]
 
     # Chunked, without Content-Length: the limit is enforced as the bytes arrive.
@@ -125,7 +126,7 @@ def test_too_large_uploads_are_refused_while_streaming(
         },
         content=body(),
     )
-    assert r.status_code == 422 and "too large" in r.json()["detail"], r.text
+    assert r.status_code == 413 and "too large" in r.json()["detail"], r.text
     assert stack.count(Scan, Scan.segment_id == segment["id"]) == 0
     assert _stored(stack) == before
 
@@ -211,7 +212,8 @@ def test_comparison_requests_are_checked(
     upload(client, tokens["mover"], segment["id"], cloud_bytes(tube_scan(seed=3, length_m=1.0)))
     assert client.post(url, headers=op, json={"scan_id": sid, "threshold_m": -1}).status_code == 422
     bad = client.post(url, headers=op, json={"scan_id": sid, "params": {"detection": {"bogus": 1}}})
-    assert bad.status_code == 422 and "detection.bogus" in bad.json()["detail"]
+    # The core's other parameters are the server's: naming one is refused, and says where.
+    assert bad.status_code == 422 and "params.detection" in bad.json()["detail"]
     other = make_segment(client, tokens["admin"])
     r = client.post(
         f"/api/v1/segments/{other['id']}/comparisons", headers=op, json={"scan_id": sid}

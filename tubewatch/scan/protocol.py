@@ -110,6 +110,7 @@ class ErrorCode(IntEnum):
     UNAUTHORIZED = 14
     RUN_MISMATCH = 15
     SERVER_ERROR = 16
+    RATE_LIMITED = 17
 
 
 class ProtocolError(ValueError):

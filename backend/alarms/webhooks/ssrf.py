@@ -228,7 +228,8 @@ def check_url(
     host = parsed.raw_host.decode("ascii").lower().replace("%25", "%")
     if not host:
         raise UnsafeWebhookURL("the URL has no host")
-    port = parsed.port or DEFAULT_PORTS[parsed.scheme]
+    # Port 0 is falsy: "or" would turn an explicit :0 into the scheme's default port.
+    port = DEFAULT_PORTS[parsed.scheme] if parsed.port is None else parsed.port
     if not 0 < port < 65536:
         raise UnsafeWebhookURL(f"port {port} refused")
 

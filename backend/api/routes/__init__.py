@@ -2,6 +2,7 @@
 
 from fastapi import APIRouter
 
+from backend.api.problems import PROBLEM_RESPONSES
 from backend.api.routes import (
     alarms,
     anomalies,
@@ -18,7 +19,7 @@ from backend.api.routes import (
     webhooks,
 )
 
-api_router = APIRouter(prefix="/api/v1")
+api_router = APIRouter(prefix="/api/v1", responses=PROBLEM_RESPONSES)
 for module in (health, tokens, movers, tubes, segments, scans, comparisons, anomalies):
     api_router.include_router(module.router)
 for module in (viewer, reports, stream, alarms, webhooks):

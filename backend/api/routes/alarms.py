@@ -15,11 +15,12 @@ from backend.alarms.schemas import (
     AlarmRulesPublic,
     AlarmsPublic,
 )
-from backend.api.deps import AdminUser, Limit, OperatorUser, SessionDep, Skip
+from backend.api.deps import AdminUser, Id, IdQuery, Limit, OperatorUser, SessionDep, Skip
+from backend.api.edge import BoundedRoute
 from backend.core.db import get_or_404, page
 from backend.models import Segment, Tube, utcnow
 
-router = APIRouter(tags=["alarms"])
+router = APIRouter(tags=["alarms"], route_class=BoundedRoute)
 
 
 @router.get("/alarms", response_model=AlarmsPublic)
@@ -27,8 +28,8 @@ def list_alarms(
     session: SessionDep,
     _: OperatorUser,
     status: Literal["active", "cleared"] | None = None,
-    segment_id: int | None = None,
-    tube_id: int | None = None,
+    segment_id: IdQuery = None,
+    tube_id: IdQuery = None,
     skip: Skip = 0,
     limit: Limit = 100,
 ) -> AlarmsPublic:
@@ -47,13 +48,13 @@ def list_alarms(
 
 
 @router.get("/alarms/{alarm_id}", response_model=AlarmPublic)
-def read_alarm(session: SessionDep, _: OperatorUser, alarm_id: int) -> AlarmPublic:
+def read_alarm(session: SessionDep, _: OperatorUser, alarm_id: Id) -> AlarmPublic:
     return AlarmPublic.model_validate(get_or_404(session, Alarm, alarm_id))
 
 
 @router.post("/alarms/{alarm_id}/acknowledge", response_model=AlarmPublic)
 def acknowledge_alarm(
-    session: SessionDep, token: OperatorUser, alarm_id: int, data: AlarmAcknowledge
+    session: SessionDep, token: OperatorUser, alarm_id: Id, data: AlarmAcknowledge
 ) -> AlarmPublic:
     """Record that an operator has seen the alarm (it stays active until a comparison clears it)."""
     alarm = get_or_404(session, Alarm, alarm_id)
@@ -63,7 +64,7 @@ def acknowledge_alarm(
 
 
 def _put_rule(
-    session: SessionDep, tube_id: int, segment_id: int | None, data: AlarmRuleCreate
+    session: SessionDep, tube_id: Id, segment_id: int | None, data: AlarmRuleCreate
 ) -> AlarmRulePublic:
     rule = session.scalars(
         sa.select(AlarmRule).where(AlarmRule.tube_id == tube_id, AlarmRule.segment_id == segment_id)
@@ -84,7 +85,7 @@ def _put_rule(
 
 @router.put("/tubes/{tube_id}/alarm-rule", response_model=AlarmRulePublic)
 def put_tube_rule(
-    session: SessionDep, _: AdminUser, tube_id: int, data: AlarmRuleCreate
+    session: SessionDep, _: AdminUser, tube_id: Id, data: AlarmRuleCreate
 ) -> AlarmRulePublic:
     """Set the tube's alarm rule (every segment without its own override uses it)."""
     get_or_404(session, Tube, tube_id)
@@ -93,7 +94,7 @@ def put_tube_rule(
 
 @router.put("/segments/{segment_id}/alarm-rule", response_model=AlarmRulePublic)
 def put_segment_rule(
-    session: SessionDep, _: AdminUser, segment_id: int, data: AlarmRuleCreate
+    session: SessionDep, _: AdminUser, segment_id: Id, data: AlarmRuleCreate
 ) -> AlarmRulePublic:
     """Override the tube's alarm rule for one segment."""
     segment = get_or_404(session, Segment, segment_id)
@@ -101,7 +102,7 @@ def put_segment_rule(
 
 
 @router.get("/tubes/{tube_id}/alarm-rules", response_model=AlarmRulesPublic)
-def tube_rules(session: SessionDep, _: OperatorUser, tube_id: int) -> AlarmRulesPublic:
+def tube_rules(session: SessionDep, _: OperatorUser, tube_id: Id) -> AlarmRulesPublic:
     """The tube's rule and its segments' overrides (none stored: the defaults apply)."""
     get_or_404(session, Tube, tube_id)
     rows = session.scalars(

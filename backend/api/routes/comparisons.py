@@ -1,26 +1,29 @@
 """A comparison job: status and progress, its anomalies and its artefacts for the viewer."""
 
+from typing import Annotated
+
 import sqlalchemy as sa
-from fastapi import APIRouter
+from fastapi import APIRouter, Path
 from fastapi.responses import FileResponse
 
-from backend.api.deps import ContextDep, Limit, OperatorUser, SessionDep, Skip
+from backend.api.deps import ContextDep, Id, Limit, OperatorUser, SessionDep, Skip
+from backend.api.edge import BoundedRoute
 from backend.core.db import get_or_404, page
 from backend.models import Anomaly, Comparison
 from backend.schemas import AnomaliesPublic, AnomalyPublic, ComparisonPublic
 from backend.services.comparisons import artefact_of, comparison_public, stored_path
 
-router = APIRouter(prefix="/comparisons", tags=["comparisons"])
+router = APIRouter(prefix="/comparisons", tags=["comparisons"], route_class=BoundedRoute)
 
 
 @router.get("/{comparison_id}", response_model=ComparisonPublic)
-def read(session: SessionDep, _: OperatorUser, comparison_id: int) -> ComparisonPublic:
+def read(session: SessionDep, _: OperatorUser, comparison_id: Id) -> ComparisonPublic:
     return comparison_public(session, get_or_404(session, Comparison, comparison_id))
 
 
 @router.get("/{comparison_id}/anomalies", response_model=AnomaliesPublic)
 def anomalies(
-    session: SessionDep, _: OperatorUser, comparison_id: int, skip: Skip = 0, limit: Limit = 1000
+    session: SessionDep, _: OperatorUser, comparison_id: Id, skip: Skip = 0, limit: Limit = 1000
 ) -> AnomaliesPublic:
     get_or_404(session, Comparison, comparison_id)
     query = sa.select(Anomaly).where(Anomaly.comparison_id == comparison_id).order_by(Anomaly.index)
@@ -30,7 +33,11 @@ def anomalies(
 
 @router.get("/{comparison_id}/artefacts/{name}", response_class=FileResponse)
 def artefact(
-    ctx: ContextDep, session: SessionDep, _: OperatorUser, comparison_id: int, name: str
+    ctx: ContextDep,
+    session: SessionDep,
+    _: OperatorUser,
+    comparison_id: Id,
+    name: Annotated[str, Path(max_length=64, pattern=r"^[a-z][a-z0-9_-]*$")],
 ) -> FileResponse:
     """A stored artefact: ``viewer`` (NPZ for the 3D viewer) or ``aligned`` (the aligned scan)."""
     found = artefact_of(session, get_or_404(session, Comparison, comparison_id), name)
@@ -44,7 +51,7 @@ def artefact(
 
 @router.get("/{comparison_id}/viewer.npz", response_class=FileResponse)
 def viewer(
-    ctx: ContextDep, session: SessionDep, user: OperatorUser, comparison_id: int
+    ctx: ContextDep, session: SessionDep, user: OperatorUser, comparison_id: Id
 ) -> FileResponse:
     """The viewer's NPZ: reference_points, comparison_points (aligned), deviations, labels.
 

@@ -3,10 +3,11 @@
 from fastapi import APIRouter, Response
 
 from backend.api.deps import ContextDep
+from backend.api.edge import BoundedRoute
 from backend.schemas import HealthPublic
 from backend.services.health import check_health
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], route_class=BoundedRoute)
 
 
 @router.get("/health", response_model=HealthPublic)

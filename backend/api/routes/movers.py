@@ -3,13 +3,14 @@
 import sqlalchemy as sa
 from fastapi import APIRouter
 
-from backend.api.deps import AdminUser, Limit, OperatorUser, SessionDep, Skip
+from backend.api.deps import AdminUser, Id, Limit, OperatorUser, SessionDep, Skip
+from backend.api.edge import BoundedRoute
 from backend.core.db import get_or_404, page
 from backend.models import Mover
 from backend.schemas import MoverCreate, MoverPublic, MoversPublic, MoverUpdate
 from backend.services.movers import create_mover, update_mover
 
-router = APIRouter(prefix="/movers", tags=["movers"])
+router = APIRouter(prefix="/movers", tags=["movers"], route_class=BoundedRoute)
 
 
 @router.post("", response_model=MoverPublic, status_code=201)
@@ -29,12 +30,12 @@ def list_movers(
 
 
 @router.get("/{mover_id}", response_model=MoverPublic)
-def read(session: SessionDep, _: OperatorUser, mover_id: int) -> MoverPublic:
+def read(session: SessionDep, _: OperatorUser, mover_id: Id) -> MoverPublic:
     return MoverPublic.model_validate(get_or_404(session, Mover, mover_id))
 
 
 @router.patch("/{mover_id}", response_model=MoverPublic)
-def update(session: SessionDep, _: AdminUser, mover_id: int, data: MoverUpdate) -> MoverPublic:
+def update(session: SessionDep, _: AdminUser, mover_id: Id, data: MoverUpdate) -> MoverPublic:
     """Change a mover's name, description or sensor (stored scans keep their geometry)."""
     mover = get_or_404(session, Mover, mover_id)
     update_mover(session, mover, data)

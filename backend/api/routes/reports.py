@@ -6,7 +6,8 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response
 
-from backend.api.deps import ContextDep, OperatorUser, SessionDep
+from backend.api.deps import ContextDep, Id, OperatorUser, SessionDep
+from backend.api.edge import BoundedRoute
 from backend.core.db import get_or_404
 from backend.models import Comparison
 from backend.schemas import DeviationProfilePublic
@@ -19,7 +20,7 @@ from backend.services.reports import (
     tube_profile,
 )
 
-router = APIRouter(prefix="/comparisons", tags=["dashboard"])
+router = APIRouter(prefix="/comparisons", tags=["dashboard"], route_class=BoundedRoute)
 
 
 @router.get("/{comparison_id}/deviation-profile", response_model=DeviationProfilePublic)
@@ -27,7 +28,7 @@ def deviation_along_chainage(
     ctx: ContextDep,
     session: SessionDep,
     _: OperatorUser,
-    comparison_id: int,
+    comparison_id: Id,
     bin_m: Annotated[float, Query(gt=0.01, le=100.0)] = 0.25,
 ) -> DeviationProfilePublic:
     """|deviation| of both clouds per chainage bin (max and 95th percentile, mm)."""
@@ -37,7 +38,7 @@ def deviation_along_chainage(
 
 @router.get("/{comparison_id}/tube-profile")
 def read_tube_profile(
-    ctx: ContextDep, session: SessionDep, _: OperatorUser, comparison_id: int
+    ctx: ContextDep, session: SessionDep, _: OperatorUser, comparison_id: Id
 ) -> dict[str, Any]:
     """The tube's per-step profiles (diameter, gradient, ...) with chainage in the tube's."""
     comparison = get_or_404(session, Comparison, comparison_id)
@@ -46,7 +47,7 @@ def read_tube_profile(
 
 
 @router.get("/{comparison_id}/report.csv", response_class=Response)
-def report_csv(session: SessionDep, _: OperatorUser, comparison_id: int) -> Response:
+def report_csv(session: SessionDep, _: OperatorUser, comparison_id: Id) -> Response:
     """The comparison's anomalies with their review, one row each."""
     get_or_404(session, Comparison, comparison_id)
     return Response(
@@ -58,7 +59,7 @@ def report_csv(session: SessionDep, _: OperatorUser, comparison_id: int) -> Resp
 
 @router.get("/{comparison_id}/report.pdf", response_class=Response)
 def report_pdf(
-    ctx: ContextDep, session: SessionDep, _: OperatorUser, comparison_id: int
+    ctx: ContextDep, session: SessionDep, _: OperatorUser, comparison_id: Id
 ) -> Response:
     """A PDF: registration quality, anomalies, deviation along chainage, tube profiles."""
     comparison = get_or_404(session, Comparison, comparison_id)

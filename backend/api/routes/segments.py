@@ -7,12 +7,14 @@ from starlette.concurrency import run_in_threadpool
 from backend.api.deps import (
     AdminUser,
     ContextDep,
+    Id,
     Limit,
     MoverUser,
     OperatorUser,
     SessionDep,
     Skip,
 )
+from backend.api.edge import BoundedRoute
 from backend.core.db import get_or_404, page
 from backend.models import Anomaly, Comparison, Scan, Segment
 from backend.schemas import (
@@ -29,11 +31,12 @@ from backend.schemas import (
     TubeInfoPublic,
 )
 from backend.services.comparisons import comparison_public, enqueue, new_comparison
+from backend.services.quotas import check_comparison_quota, check_upload_quota
 from backend.services.scans import scan_public
 from backend.services.tubes import segment_public, set_reference
 from backend.services.uploads import ingest_upload, receive_upload
 
-router = APIRouter(prefix="/segments", tags=["segments"])
+router = APIRouter(prefix="/segments", tags=["segments"], route_class=BoundedRoute)
 
 UPLOAD_BODY = {
     "requestBody": {
@@ -62,13 +65,13 @@ UPLOAD_BODY = {
 
 
 @router.get("/{segment_id}", response_model=SegmentPublic)
-def read(session: SessionDep, _: OperatorUser, segment_id: int) -> SegmentPublic:
+def read(session: SessionDep, _: OperatorUser, segment_id: Id) -> SegmentPublic:
     return segment_public(session, get_or_404(session, Segment, segment_id))
 
 
 @router.put("/{segment_id}/reference", response_model=SegmentPublic)
 def change_reference(
-    session: SessionDep, _: AdminUser, segment_id: int, data: SegmentReference
+    session: SessionDep, _: AdminUser, segment_id: Id, data: SegmentReference
 ) -> SegmentPublic:
     """Make one of the segment's earlier scans its current reference."""
     segment = get_or_404(session, Segment, segment_id)
@@ -90,7 +93,7 @@ async def upload_scan(
     ctx: ContextDep,
     session: SessionDep,
     token: MoverUser,
-    segment_id: int,
+    segment_id: Id,
 ) -> ScanUploadPublic:
     """Upload a PCD, PLY, LAS/LAZ or NPZ scan (multipart: ``file``, ``kind``, metadata).
 
@@ -98,9 +101,8 @@ async def upload_scan(
     answer's ``comparison`` says which.
     """
     segment = await run_in_threadpool(get_or_404, session, Segment, segment_id)
-    received = await receive_upload(
-        request, ctx.storage, max_file_bytes=ctx.settings.max_upload_bytes
-    )
+    await run_in_threadpool(check_upload_quota, session, ctx.settings, token)
+    received = await receive_upload(request, ctx.storage, ctx.settings)
     try:
         added = await run_in_threadpool(ingest_upload, ctx, session, segment, received, token)
     finally:
@@ -117,7 +119,7 @@ async def upload_scan(
 
 @router.get("/{segment_id}/scans", response_model=ScansPublic)
 def list_scans(
-    session: SessionDep, _: OperatorUser, segment_id: int, skip: Skip = 0, limit: Limit = 100
+    session: SessionDep, _: OperatorUser, segment_id: Id, skip: Skip = 0, limit: Limit = 100
 ) -> ScansPublic:
     """The segment's scan history, newest first."""
     segment = get_or_404(session, Segment, segment_id)
@@ -131,11 +133,12 @@ def request_comparison(
     ctx: ContextDep,
     session: SessionDep,
     token: OperatorUser,
-    segment_id: int,
+    segment_id: Id,
     data: ComparisonCreate,
 ) -> ComparisonPublic:
     """Queue a comparison of one of the segment's scans with its reference (202: a job)."""
     segment = get_or_404(session, Segment, segment_id)
+    check_comparison_quota(session, ctx.settings, token)
     scan = get_or_404(session, Scan, data.scan_id)
     reference = (
         get_or_404(session, Scan, data.reference_scan_id) if data.reference_scan_id else None
@@ -158,7 +161,7 @@ def request_comparison(
 
 @router.get("/{segment_id}/comparisons", response_model=ComparisonsPublic)
 def list_comparisons(
-    session: SessionDep, _: OperatorUser, segment_id: int, skip: Skip = 0, limit: Limit = 100
+    session: SessionDep, _: OperatorUser, segment_id: Id, skip: Skip = 0, limit: Limit = 100
 ) -> ComparisonsPublic:
     get_or_404(session, Segment, segment_id)
     query = (
@@ -174,7 +177,7 @@ def list_comparisons(
 def anomaly_history(
     session: SessionDep,
     _: OperatorUser,
-    segment_id: int,
+    segment_id: Id,
     review_status: ReviewStatus | None = None,
     skip: Skip = 0,
     limit: Limit = 100,
@@ -190,7 +193,7 @@ def anomaly_history(
 
 
 @router.get("/{segment_id}/tube", response_model=TubeInfoPublic)
-def tube_information(session: SessionDep, _: OperatorUser, segment_id: int) -> TubeInfoPublic:
+def tube_information(session: SessionDep, _: OperatorUser, segment_id: Id) -> TubeInfoPublic:
     """Gradient, diameter, ovality and envelope clearance from the latest finished comparison."""
     get_or_404(session, Segment, segment_id)
     latest = session.scalar(

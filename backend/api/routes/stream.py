@@ -22,11 +22,21 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
-from backend.api.deps import ContextDep, MoverUser, OperatorUser, RunsDep, SessionDep
+from backend.api.deps import (
+    ContextDep,
+    Id,
+    MoverUser,
+    OperatorUser,
+    RunId,
+    RunsDep,
+    SessionDep,
+    authenticate_client,
+)
+from backend.api.edge import BoundedRoute
 from backend.core.context import ServiceContext
 from backend.core.db import get_or_404
 from backend.core.errors import ServiceError
-from backend.core.security import allows, authenticate
+from backend.core.security import allows
 from backend.models import Tube
 from backend.services.stream import (
     ACK_EVERY_FRAMES,
@@ -34,6 +44,8 @@ from backend.services.stream import (
     RunIngest,
     RunRegistry,
     StreamRefusedError,
+    check_run_owner,
+    check_run_quota,
     list_run_states,
     read_bag,
     read_state,
@@ -56,7 +68,7 @@ from tubewatch.scan.protocol import (
 )
 
 log = logging.getLogger(__name__)
-router = APIRouter(tags=["stream"])
+router = APIRouter(tags=["stream"], route_class=BoundedRoute)
 
 ACK_EVERY_BYTES = 8 * 1024 * 1024
 ACK_EVERY_S = 0.5
@@ -64,19 +76,21 @@ ACK_EVERY_S = 0.5
 HEADER_TIMEOUT_S = 30.0
 
 
-def _mover_token_id(ctx: ServiceContext, authorization: str | None) -> int:
+def _mover_token_id(ctx: ServiceContext, authorization: str | None, client: str) -> int:
     scheme, _, secret = (authorization or "").partition(" ")
     if scheme.lower() != "bearer" or not secret.strip():
         raise StreamRefusedError(ErrorCode.UNAUTHORIZED, "missing bearer token")
-    with ctx.sessions() as session:
-        token = authenticate(session, secret.strip())
-        if token is None:
-            raise StreamRefusedError(ErrorCode.UNAUTHORIZED, "invalid or revoked token")
-        if not allows(token.role, ("mover",)):
-            raise StreamRefusedError(
-                ErrorCode.WRONG_ROLE, f"streaming needs the mover role; the token is {token.role}"
-            )
-        return token.id
+    try:
+        with ctx.sessions() as session:
+            token = authenticate_client(ctx, session, secret.strip(), client)
+    except ServiceError as err:  # throttled (429) or refused (401)
+        code = ErrorCode.RATE_LIMITED if err.status_code == 429 else ErrorCode.UNAUTHORIZED
+        raise StreamRefusedError(code, err.detail, retryable=err.status_code == 429) from err
+    if not allows(token.role, ("mover",)):
+        raise StreamRefusedError(
+            ErrorCode.WRONG_ROLE, f"streaming needs the mover role; the token is {token.role}"
+        )
+    return token.id
 
 
 class _Batch:
@@ -146,11 +160,16 @@ async def mover_stream(websocket: WebSocket) -> None:
     await websocket.accept()
     run: RunIngest | None = None
     try:
+        client = websocket.client.host if websocket.client else "unknown"
         token_id = await run_in_threadpool(
-            _mover_token_id, ctx, websocket.headers.get("authorization")
+            _mover_token_id, ctx, websocket.headers.get("authorization"), client
         )
-        first = await asyncio.wait_for(websocket.receive_bytes(), HEADER_TIMEOUT_S)
-        opening = decode_frame(first)
+        first = await asyncio.wait_for(websocket.receive(), HEADER_TIMEOUT_S)
+        if first["type"] == "websocket.disconnect":
+            return
+        if first.get("bytes") is None:
+            raise ProtocolError(ErrorCode.BAD_MAGIC, "a text message; frames are binary")
+        opening = decode_frame(first["bytes"])
         if not isinstance(opening, RunHeaderFrame):
             raise ProtocolError(
                 ErrorCode.OUT_OF_ORDER, f"{type(opening).__name__} before the RUN_HEADER"
@@ -244,37 +263,54 @@ async def _refuse(websocket: WebSocket, err: StreamRefusedError) -> None:
 # --- a whole bag over REST -------------------------------------------------------------
 
 
-@router.post("/tubes/{tube_id}/runs", status_code=202)
+BAG_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {"file": {"type": "string", "format": "binary"}},
+                }
+            }
+        },
+    }
+}
+
+
+@router.post("/tubes/{tube_id}/runs", status_code=202, openapi_extra=BAG_BODY)
 async def upload_bag(
     request: Request,
     ctx: ContextDep,
     runs: RunsDep,
     session: SessionDep,
     token: MoverUser,
-    tube_id: int,
+    tube_id: Id,
 ) -> JSONResponse:
-    """Replay a ROS bag (multipart ``file``: ROS1 .bag, ROS2 .mcap or .db3) into the tube."""
+    """Replay a ROS bag (multipart ``file``: ROS1 .bag, ROS2 .mcap or .db3) into the tube.
+
+    The bag is read before anything is stored: a refused bag leaves nothing on disk.
+    """
     get_or_404(session, Tube, tube_id)
     token_id = token.id
     session.close()  # the upload may take long; hold no connection meanwhile
-    upload = await receive_upload(
-        request, ctx.storage, max_file_bytes=ctx.settings.max_upload_bytes
-    )
+    upload = await receive_upload(request, ctx.storage, ctx.settings)
     assert upload.temp_path is not None
     try:
         suffix = upload.temp_path.suffix
         if suffix not in BAG_SUFFIXES:
             raise ServiceError(
                 422,
-                f"unknown bag format {suffix or 'without extension'!r} in {upload.filename!r}: "
-                f"expected one of {', '.join(BAG_SUFFIXES)}",
+                f"unknown bag format in {upload.filename!r}: expected one of "
+                f"{', '.join(BAG_SUFFIXES)}",
+                problem="bad-bag",
             )
+        bag, header = await run_in_threadpool(read_bag, upload.temp_path, tube_id, upload.filename)
+        await run_in_threadpool(_may_start, ctx, header.run_id, token_id)
         stored = ctx.storage.put(upload.temp_path, "bags", suffix, upload.sha256)
     finally:
         upload.temp_path.unlink(missing_ok=True)
-    bag, header = await run_in_threadpool(
-        read_bag, ctx.storage.absolute(stored.path), tube_id, upload.filename
-    )
     runs.connected.add(header.run_id)
     threading.Thread(
         target=replay_bag, args=(ctx, runs, bag, header, token_id), daemon=True, name="bag-replay"
@@ -284,6 +320,20 @@ async def upload_bag(
         status_code=202,
         headers={"Location": f"/api/v1/runs/{header.run_id}"},
     )
+
+
+def _may_start(ctx: ServiceContext, run_id: str, token_id: int) -> None:
+    """The bag's run may go on with this token (409), or start within its quota (429)."""
+    state = read_state(ctx, run_id)
+    try:
+        if state is not None:
+            check_run_owner(state, run_id, token_id)
+        else:
+            check_run_quota(ctx, token_id)
+    except StreamRefusedError as err:
+        if err.code == ErrorCode.RATE_LIMITED:
+            raise ServiceError(429, err.message, problem="quota-exceeded") from err
+        raise ServiceError(409, err.message, problem="run-of-another-token") from err
 
 
 # --- runs ------------------------------------------------------------------------------
@@ -297,7 +347,7 @@ def list_runs(ctx: ContextDep, runs: RunsDep, _: OperatorUser) -> dict[str, Any]
 
 
 @router.get("/runs/{run_id}")
-def read_run(ctx: ContextDep, runs: RunsDep, _: OperatorUser, run_id: str) -> dict[str, Any]:
+def read_run(ctx: ContextDep, runs: RunsDep, _: OperatorUser, run_id: RunId) -> dict[str, Any]:
     try:
         state = read_state(ctx, run_id)
     except ValueError:

@@ -3,13 +3,14 @@
 import sqlalchemy as sa
 from fastapi import APIRouter
 
-from backend.api.deps import AdminUser, CurrentUser, Limit, SessionDep, Skip
+from backend.api.deps import AdminUser, CurrentUser, Id, Limit, SessionDep, Skip
+from backend.api.edge import BoundedRoute
 from backend.core.db import get_or_404, page
 from backend.core.security import create_token
 from backend.models import ApiToken, utcnow
 from backend.schemas import TokenCreate, TokenCreatedPublic, TokenPublic, TokensPublic
 
-router = APIRouter(tags=["tokens"])
+router = APIRouter(tags=["tokens"], route_class=BoundedRoute)
 
 
 @router.get("/auth/me", response_model=TokenPublic)
@@ -34,7 +35,7 @@ def list_tokens(
 
 
 @router.delete("/tokens/{token_id}", response_model=TokenPublic)
-def revoke(session: SessionDep, _: AdminUser, token_id: int) -> TokenPublic:
+def revoke(session: SessionDep, _: AdminUser, token_id: Id) -> TokenPublic:
     token = get_or_404(session, ApiToken, token_id)
     if token.revoked_at is None:
         token.revoked_at = utcnow()

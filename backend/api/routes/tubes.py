@@ -3,7 +3,8 @@
 import sqlalchemy as sa
 from fastapi import APIRouter
 
-from backend.api.deps import AdminUser, Limit, OperatorUser, SessionDep, Skip
+from backend.api.deps import AdminUser, Id, Limit, OperatorUser, SessionDep, Skip
+from backend.api.edge import BoundedRoute
 from backend.core.db import get_or_404, page
 from backend.models import Segment, Tube
 from backend.schemas import (
@@ -16,7 +17,7 @@ from backend.schemas import (
 )
 from backend.services.tubes import create_segment, create_tube, segment_public, tube_public
 
-router = APIRouter(tags=["tubes"])
+router = APIRouter(tags=["tubes"], route_class=BoundedRoute)
 
 
 @router.post("/tubes", response_model=TubePublic, status_code=201)
@@ -35,13 +36,13 @@ def list_tubes(
 
 
 @router.get("/tubes/{tube_id}", response_model=TubePublic)
-def read(session: SessionDep, _: OperatorUser, tube_id: int) -> TubePublic:
+def read(session: SessionDep, _: OperatorUser, tube_id: Id) -> TubePublic:
     return tube_public(session, get_or_404(session, Tube, tube_id))
 
 
 @router.post("/tubes/{tube_id}/segments", response_model=SegmentPublic, status_code=201)
 def add_segment(
-    session: SessionDep, _: AdminUser, tube_id: int, data: SegmentCreate
+    session: SessionDep, _: AdminUser, tube_id: Id, data: SegmentCreate
 ) -> SegmentPublic:
     tube = get_or_404(session, Tube, tube_id)
     segment = create_segment(session, tube, data)
@@ -51,7 +52,7 @@ def add_segment(
 
 @router.get("/tubes/{tube_id}/segments", response_model=SegmentsPublic)
 def list_segments(
-    session: SessionDep, _: OperatorUser, tube_id: int, skip: Skip = 0, limit: Limit = 100
+    session: SessionDep, _: OperatorUser, tube_id: Id, skip: Skip = 0, limit: Limit = 100
 ) -> SegmentsPublic:
     get_or_404(session, Tube, tube_id)
     query = sa.select(Segment).where(Segment.tube_id == tube_id).order_by(Segment.chainage_start_m)

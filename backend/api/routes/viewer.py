@@ -6,32 +6,31 @@ ticket back in ``TICKET_HEADER`` and these routes check it (``backend.core.secur
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 from fastapi.responses import FileResponse
 
-from backend.api.deps import ContextDep, OperatorUser, SessionDep, TicketDep
+from backend.api.deps import ContextDep, Id, OperatorUser, SessionDep, TicketDep
+from backend.api.edge import BoundedRoute
 from backend.core.db import get_or_404
 from backend.models import Comparison
 from backend.schemas import ViewerLinkPublic, ViewerSessionPublic
 from backend.services.comparisons import artefact_of
 from backend.services.viewer import viewer_file, viewer_link, viewer_session
 
-router = APIRouter(tags=["dashboard"])
+router = APIRouter(tags=["dashboard"], route_class=BoundedRoute)
 
 
 @router.post(
     "/comparisons/{comparison_id}/viewer-link", response_model=ViewerLinkPublic, status_code=201
 )
 def create_viewer_link(
-    request: Request, ctx: ContextDep, session: SessionDep, token: OperatorUser, comparison_id: int
+    ctx: ContextDep, session: SessionDep, token: OperatorUser, comparison_id: Id
 ) -> ViewerLinkPublic:
     """A short-lived link to the 3D viewer for this comparison (409 until it is done)."""
     comparison = get_or_404(session, Comparison, comparison_id)
     artefact_of(session, comparison, "viewer")
-    base = ctx.settings.viewer_url
-    if base is None:  # the viewer beside the API, on its default port
-        base = f"{request.url.scheme}://{request.url.hostname or '127.0.0.1'}:8080"
-    return viewer_link(ctx, comparison, token.id, base.rstrip("/"))
+    # From the settings only: a Host header is the client's to choose.
+    return viewer_link(ctx, comparison, token.id, ctx.settings.viewer_base_url)
 
 
 @router.get("/viewer/session", response_model=ViewerSessionPublic)

@@ -4,7 +4,13 @@ import sqlalchemy as sa
 from fastapi import APIRouter, status
 
 from backend.alarms.models import WebhookAttempt, WebhookEndpoint, WebhookMessage
-from backend.alarms.rules import DELIVER_TASK, register_endpoint, replay, set_endpoint_enabled
+from backend.alarms.rules import (
+    DELIVER_TASK,
+    checked_url,
+    register_endpoint,
+    replay,
+    set_endpoint_enabled,
+)
 from backend.alarms.schemas import (
     AttemptPublic,
     DeliveriesPublic,
@@ -15,11 +21,12 @@ from backend.alarms.schemas import (
     WebhooksPublic,
     WebhookUpdate,
 )
-from backend.api.deps import AdminUser, ContextDep, Limit, SessionDep, Skip
+from backend.api.deps import AdminUser, ContextDep, Id, Limit, SessionDep, Skip
+from backend.api.edge import BoundedRoute
 from backend.core.db import get_or_404, page
 from backend.core.errors import ServiceError
 
-router = APIRouter(prefix="/webhooks", tags=["webhooks"])
+router = APIRouter(prefix="/webhooks", tags=["webhooks"], route_class=BoundedRoute)
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=WebhookCreatedPublic)
@@ -48,16 +55,19 @@ def list_all(
 
 
 @router.get("/{endpoint_id}", response_model=WebhookPublic)
-def read(session: SessionDep, _: AdminUser, endpoint_id: int) -> WebhookPublic:
+def read(session: SessionDep, _: AdminUser, endpoint_id: Id) -> WebhookPublic:
     return WebhookPublic.model_validate(get_or_404(session, WebhookEndpoint, endpoint_id))
 
 
 @router.patch("/{endpoint_id}", response_model=WebhookPublic)
 def update(
-    session: SessionDep, _: AdminUser, endpoint_id: int, data: WebhookUpdate
+    ctx: ContextDep, session: SessionDep, _: AdminUser, endpoint_id: Id, data: WebhookUpdate
 ) -> WebhookPublic:
-    """Change the events, or enable / disable (disabling cancels its pending messages)."""
+    """Change the URL (checked by the SSRF guard as at registration), the events, or enable /
+    disable (disabling cancels its pending messages)."""
     endpoint = get_or_404(session, WebhookEndpoint, endpoint_id)
+    if data.url is not None:
+        endpoint.url = checked_url(data.url, ctx.settings.webhook_allowed_hosts)
     if data.events is not None:
         endpoint.events = sorted(set(data.events))
     if data.enabled is not None:
@@ -67,7 +77,7 @@ def update(
 
 
 @router.delete("/{endpoint_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete(session: SessionDep, _: AdminUser, endpoint_id: int) -> None:
+def delete(session: SessionDep, _: AdminUser, endpoint_id: Id) -> None:
     session.delete(get_or_404(session, WebhookEndpoint, endpoint_id))
     session.commit()
 
@@ -85,7 +95,7 @@ def _delivery(session: SessionDep, message: WebhookMessage) -> DeliveryPublic:
 
 @router.get("/{endpoint_id}/deliveries", response_model=DeliveriesPublic)
 def deliveries(
-    session: SessionDep, _: AdminUser, endpoint_id: int, skip: Skip = 0, limit: Limit = 100
+    session: SessionDep, _: AdminUser, endpoint_id: Id, skip: Skip = 0, limit: Limit = 100
 ) -> DeliveriesPublic:
     """The endpoint's messages, newest first, each with its attempts (status codes, times)."""
     get_or_404(session, WebhookEndpoint, endpoint_id)
@@ -104,7 +114,7 @@ def deliveries(
     response_model=DeliveryPublic,
 )
 def replay_delivery(
-    ctx: ContextDep, session: SessionDep, _: AdminUser, endpoint_id: int, delivery_id: int
+    ctx: ContextDep, session: SessionDep, _: AdminUser, endpoint_id: Id, delivery_id: Id
 ) -> DeliveryPublic:
     """Send a delivered or failed message again (same webhook-id, same body)."""
     message = get_or_404(session, WebhookMessage, delivery_id)
