@@ -41,7 +41,32 @@ SECURITY_HEADERS = {
     "Cache-Control": "no-store",
     "Referrer-Policy": "no-referrer",
     "X-Content-Type-Options": "nosniff",
+    "Cross-Origin-Opener-Policy": "same-origin",
 }
+
+
+def framing_headers(dashboard_origin: str) -> dict[str, str]:
+    """Who may frame the viewer: the dashboard it belongs to (its iframe), nobody else.
+
+    CSP frame-ancestors names the dashboard's origin; X-Frame-Options, for browsers without
+    it, can name none but the page's own, so it says SAMEORIGIN (browsers that know
+    frame-ancestors ignore it).
+    """
+    ancestors = " ".join(dict.fromkeys(["'self'", dashboard_origin.rstrip("/")]))
+    return {
+        "Content-Security-Policy": f"frame-ancestors {ancestors}; object-src 'none'; "
+        "base-uri 'none'; form-action 'none'",
+        "X-Frame-Options": "SAMEORIGIN",
+    }
+
+
+def origin_of(url: str) -> str:
+    """scheme://host[:port] of a URL (the dashboard's origin is the API's)."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    return f"{parts.scheme}://{parts.netloc}"
+
 
 TicketCheck = Callable[[str], Awaitable[bool]]
 
@@ -59,21 +84,30 @@ def ticket_of(path: str) -> str | None:
     return match.group(1) if match else None
 
 
-def _html(status: http.HTTPStatus, body: str) -> Response:
+def _html(status: http.HTTPStatus, body: str, security: dict[str, str]) -> Response:
     data = body.encode("utf-8")
     headers = Headers(
         {"Content-Type": "text/html; charset=utf-8", "Content-Length": str(len(data))}
     )
-    headers.update(SECURITY_HEADERS)
+    headers.update(security)
     return Response(status.value, status.phrase, headers, data)
 
 
 class Gate:
     """Serves ``/view/<ticket>`` on (host, port) and relays to viser at 127.0.0.1:upstream_port."""
 
-    def __init__(self, check: TicketCheck, upstream_port: int, host: str, port: int) -> None:
+    def __init__(
+        self,
+        check: TicketCheck,
+        upstream_port: int,
+        host: str,
+        port: int,
+        dashboard_origin: str = "'self'",
+    ) -> None:
         self.check, self.upstream_port = check, upstream_port
         self.host, self.port = host, port
+        self.headers = {**SECURITY_HEADERS, **framing_headers(dashboard_origin)}
+        """Every answer's: who may frame the viewer is the dashboard (``dashboard_origin``)."""
         self._page = viser_page()
         self._page_gz = gzip.compress(self._page)
         self._server: Server | None = None
@@ -85,7 +119,8 @@ class Gate:
         upgrade = request.headers.get("Upgrade", "").lower() == "websocket"
         if ticket is None:
             status = http.HTTPStatus.FORBIDDEN if not upgrade else http.HTTPStatus.NOT_FOUND
-            return _html(status, REFUSED_PAGE.format(reason="This address needs a viewer link."))
+            reason = "This address needs a viewer link."
+            return _html(status, REFUSED_PAGE.format(reason=reason), self.headers)
         try:
             valid = await self.check(ticket)
         except Exception:  # the API is down or broken: fail closed
@@ -93,11 +128,13 @@ class Gate:
             return _html(
                 http.HTTPStatus.SERVICE_UNAVAILABLE,
                 REFUSED_PAGE.format(reason="The TubeWatch API could not be reached."),
+                self.headers,
             )
         if not valid:
             return _html(
                 http.HTTPStatus.FORBIDDEN,
                 REFUSED_PAGE.format(reason="This viewer link is invalid or has expired."),
+                self.headers,
             )
         if upgrade:
             return None  # go on with the websocket handshake
@@ -110,7 +147,7 @@ class Gate:
                 "Content-Encoding": "gzip" if use_gzip else "identity",
             }
         )
-        headers.update(SECURITY_HEADERS)
+        headers.update(self.headers)
         return Response(200, "OK", headers, body)
 
     async def _relay(self, browser: ServerConnection) -> None:

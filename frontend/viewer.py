@@ -27,7 +27,7 @@ import numpy as np
 import viser
 
 from frontend.api import TicketRefusedError, ViewerApi, ViewerData
-from frontend.gate import Gate, ticket_of
+from frontend.gate import Gate, origin_of, ticket_of
 from frontend.scene import (
     BLUE,
     BOX,
@@ -320,7 +320,7 @@ def _async_check(api_url: str) -> Any:
 
 
 async def _serve(app: ViewerApp, api_url: str, host: str, port: int) -> None:
-    gate = Gate(_async_check(api_url), app.port, host, port)
+    gate = Gate(_async_check(api_url), app.port, host, port, origin_of(api_url))
     await gate.start()
     print(
         f"TubeWatch viewer on http://{host}:{gate.port}/view/<ticket> (links come from the "

@@ -9,6 +9,7 @@ task runs, a comparison has one set of anomalies.
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import socket
@@ -281,7 +282,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
         raise
     except Exception as exc:  # bad data or a failing pipeline: the job fails with the reason
         log.warning("comparison %s failed", comparison_id, exc_info=True)
-        return _fail(ctx, comparison_id, owner, _reason(exc))
+        return _fail(ctx, comparison_id, owner, _reason(exc, ctx.settings.task_time_limit_s))
 
     anomalies = [
         Anomaly(
@@ -365,11 +366,17 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
     return Outcome("done", f"{len(anomalies)} anomalies", tuple(messages))
 
 
-def _reason(exc: BaseException) -> str:
+def over_budget_reason(budget_s: float) -> str:
+    return f"stopped: the comparison ran past its time budget of {budget_s:g} s"
+
+
+def _reason(exc: BaseException, budget_s: float) -> str:
     from celery.exceptions import SoftTimeLimitExceeded
 
     if isinstance(exc, SoftTimeLimitExceeded):
-        return "the comparison took longer than the task time limit"
+        return over_budget_reason(budget_s)
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return "the data directory is full: the comparison's results could not be written"
     text = str(exc).strip() or repr(exc)
     if isinstance(exc, (ValueError, FileNotFoundError)):
         return text[:4000]

@@ -11,20 +11,58 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from collections.abc import Callable
-from datetime import timedelta
+from datetime import datetime, timedelta
 
 import sqlalchemy as sa
 
+from backend.alarms.rules import on_comparison_failed
 from backend.core.context import ServiceContext
 from backend.models import Comparison, WorkerHeartbeat, utcnow
-from worker.comparison import MAX_ATTEMPTS
+from worker.comparison import MAX_ATTEMPTS, over_budget_reason
 
 log = logging.getLogger(__name__)
 
 
-def orphaned_jobs(ctx: ServiceContext, *, include_queued: bool) -> list[int]:
-    """Put stale running jobs back to queued; the ids to re-send (stale, and queued if asked)."""
+def fail_over_budget(ctx: ServiceContext) -> list[int]:
+    """Fail the running jobs that have outlived their time budget and its grace.
+
+    Celery kills the pool process of such a job (its native code never saw the soft limit);
+    the job row would otherwise look stale and be run again, and killed again.
+    """
+    settings = ctx.settings
+    limit = settings.task_time_limit_s + settings.task_kill_grace_s
+    cutoff = utcnow() - timedelta(seconds=limit)
+    reason = over_budget_reason(settings.task_time_limit_s) + " (its process was killed)"
+    with ctx.sessions.begin() as session:
+        ids = list(
+            session.scalars(
+                sa.select(Comparison.id).where(
+                    Comparison.status == "running", Comparison.started_at < cutoff
+                )
+            )
+        )
+        for comparison_id in ids:
+            failed = session.execute(
+                sa.update(Comparison)
+                .where(Comparison.id == comparison_id, Comparison.status == "running")
+                .values(status="failed", stage="failed", error=reason, finished_at=utcnow())
+            )
+            if failed.rowcount == 1:  # type: ignore[attr-defined]
+                on_comparison_failed(session, comparison_id, reason, settings.public_url)
+    if ids:
+        log.warning("comparisons %s ran past their time budget: failed", ids)
+    return ids
+
+
+def orphaned_jobs(
+    ctx: ServiceContext, *, include_queued: bool, queued_before: datetime | None = None
+) -> list[int]:
+    """Put stale running jobs back to queued; the ids to re-send: stale ones, every queued one
+    if ``include_queued``, else the queued ones created before ``queued_before`` (their message
+    may have been lost, e.g. with a broker that restarted empty)."""
+    fail_over_budget(ctx)
     stale = utcnow() - timedelta(seconds=ctx.settings.stale_after_s)
     is_stale = sa.and_(
         Comparison.status == "running",
@@ -50,14 +88,21 @@ def orphaned_jobs(ctx: ServiceContext, *, include_queued: bool) -> list[int]:
             )
         query = sa.select(Comparison.id).where(Comparison.status == "queued")
         if not include_queued:
-            query = query.where(Comparison.id.in_(stale_ids or [-1]))
+            again: sa.ColumnElement[bool] = Comparison.id.in_(stale_ids or [-1])
+            if queued_before is not None:
+                again = sa.or_(again, Comparison.created_at < queued_before)
+            query = query.where(again)
         return list(session.scalars(query.order_by(Comparison.id)))
 
 
 def requeue_orphans(
-    ctx: ServiceContext, send: Callable[[int], None], *, include_queued: bool
+    ctx: ServiceContext,
+    send: Callable[[int], None],
+    *,
+    include_queued: bool,
+    queued_before: datetime | None = None,
 ) -> list[int]:
-    ids = orphaned_jobs(ctx, include_queued=include_queued)
+    ids = orphaned_jobs(ctx, include_queued=include_queued, queued_before=queued_before)
     for comparison_id in ids:
         send(comparison_id)
     if ids:
@@ -118,6 +163,9 @@ class Supervisor:
 
     def __init__(self, ctx: ServiceContext, hostname: str, send: Callable[[int], None]) -> None:
         self.ctx, self.hostname, self.send = ctx, hostname, send
+        self._sent: dict[int, float] = {}
+        """When this process last re-sent a queued job (so a long queue is not re-sent at
+        every sweep)."""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="tw-supervisor", daemon=True)
 
@@ -134,6 +182,19 @@ class Supervisor:
         except Exception:
             log.warning("could not remove the heartbeat row of %s", self.hostname, exc_info=True)
 
+    def _sweep(self) -> None:
+        """Stale and over-budget jobs, and queued jobs whose message may be lost."""
+        after = self.ctx.settings.requeue_queued_after_s
+        now = time.monotonic()
+
+        def send(comparison_id: int) -> None:
+            if now - self._sent.get(comparison_id, -1e18) >= after:
+                self._sent[comparison_id] = now
+                self.send(comparison_id)
+
+        queued_before = utcnow() - timedelta(seconds=after)
+        requeue_orphans(self.ctx, send, include_queued=False, queued_before=queued_before)
+
     def _run(self) -> None:
         settings = self.ctx.settings
         next_sweep = settings.recovery_interval_s
@@ -144,7 +205,7 @@ class Supervisor:
                 beat(self.ctx, self.hostname)
                 if waited >= next_sweep:
                     waited = 0.0
-                    requeue_orphans(self.ctx, self.send, include_queued=False)
+                    self._sweep()
                     prune_local_broker(self.ctx)
             except Exception:
                 log.warning("worker supervisor step failed", exc_info=True)

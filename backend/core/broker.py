@@ -37,8 +37,10 @@ def make_celery(settings: Settings, main: str = "tubewatch") -> Celery:
         task_ignore_result=True,
         task_acks_late=True,
         task_reject_on_worker_lost=True,
-        task_time_limit=settings.task_time_limit_s,
-        task_soft_time_limit=max(settings.task_time_limit_s - 60, 1),
+        # The soft limit is the budget (the task fails the job with the reason); the hard one
+        # kills a pool process whose native code does not return (recovery fails the job).
+        task_soft_time_limit=settings.task_time_limit_s,
+        task_time_limit=settings.task_time_limit_s + settings.task_kill_grace_s,
         worker_prefetch_multiplier=1,
         worker_max_tasks_per_child=50,
         worker_hijack_root_logger=False,
