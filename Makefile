@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 
 LINT_DIRS := $(wildcard tubewatch apps backend worker frontend tests benchmarks migrations)
 
-.PHONY: venv venv-browser demo test lint format bench clean
+.PHONY: venv venv-browser demo test lint format bench fuzz load clean
 
 venv:
 	@bash scripts/bootstrap.sh
@@ -31,6 +31,15 @@ test: venv-browser lint
 
 bench: venv
 	$(PY) -m benchmarks.run
+
+# The readers under coverage-guided fuzzing (atheris), FUZZ_RUNS inputs (CI runs a sample).
+FUZZ_RUNS ?= 1000000
+fuzz: venv
+	$(PY) -m tests.fuzz.fuzz_readers -atheris_runs=$(FUZZ_RUNS)
+
+# 50 concurrent 25 MB uploads and 5 movers streaming, on both deployments (loopback only).
+load: venv
+	$(PY) -m tests.load.run_load
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
