@@ -45,7 +45,9 @@ FORMATS = (
     ("laz", None),
 )
 MAX_POINTS = 100_000
-WORK = Path(tempfile.mkdtemp(prefix="tw-fuzz-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None))
+WORK = Path(
+    tempfile.mkdtemp(prefix="tw-fuzz-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+)
 
 
 def _cloud() -> PointCloud:
@@ -65,7 +67,9 @@ def seed_corpus(folder: Path) -> None:
     for index, (fmt, data) in enumerate(FORMATS):
         path = WORK / f"seed.{fmt}"
         write_point_cloud(path, cloud, format=fmt, pcd_data=data or "binary")
-        (folder / f"seed-{index}-{fmt}-{data or 'x'}").write_bytes(bytes([index]) + path.read_bytes())
+        (folder / f"seed-{index}-{fmt}-{data or 'x'}").write_bytes(
+            bytes([index]) + path.read_bytes()
+        )
         path.unlink()
 
 
