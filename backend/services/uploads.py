@@ -108,27 +108,31 @@ def temp_suffix(filename: str) -> str:
 
 
 async def timed_chunks(request: Request, settings: Settings) -> AsyncIterator[bytes]:
-    """The request body's chunks, refused with 408 when it comes too slowly.
+    """The request body's chunks, refused with 408 when the client sends too slowly.
 
-    After ``body_grace_s`` the body must have come at ``body_min_bytes_per_s`` on average, and
-    no wait for the next chunk may pass ``body_idle_timeout_s``: a client trickling a few bytes
-    at a time cannot hold a connection (and a temp file) open for ever.
+    After ``body_grace_s`` of waiting the body must have come at ``body_min_bytes_per_s`` on
+    average, and no wait for the next chunk may pass ``body_idle_timeout_s``: a client
+    trickling a few bytes at a time cannot hold a connection (and a temp file) open for ever.
+    Only the time spent waiting for the client counts: a server busy with many uploads at once
+    reads each of them more slowly, and that is not the client's fault.
     """
     chunks = request.stream().__aiter__()
-    started = time.monotonic()
+    waited = 0.0
     received = 0
     while True:
-        elapsed = time.monotonic() - started
-        allowed = settings.body_grace_s + received / settings.body_min_bytes_per_s - elapsed
+        allowed = settings.body_grace_s + received / settings.body_min_bytes_per_s - waited
         wait = min(allowed, settings.body_idle_timeout_s)
         if wait <= 0:
             raise _too_slow(settings)
+        started = time.monotonic()
         try:
             chunk = await asyncio.wait_for(chunks.__anext__(), wait)
         except StopAsyncIteration:
             return
         except TimeoutError as exc:
             raise _too_slow(settings) from exc
+        finally:
+            waited += time.monotonic() - started
         received += len(chunk)
         yield chunk
 

@@ -100,9 +100,18 @@ async def upload_scan(
     A comparison scan of a segment with a reference queues a comparison by itself; the
     answer's ``comparison`` says which.
     """
-    segment = await run_in_threadpool(get_or_404, session, Segment, segment_id)
+    await run_in_threadpool(get_or_404, session, Segment, segment_id)
     await run_in_threadpool(check_upload_quota, session, ctx.settings, token)
+    # The body may take minutes: hold no database connection meanwhile (the session takes a
+    # new one when it is used again, and the segment is read again then).
+    await run_in_threadpool(session.close)
     received = await receive_upload(request, ctx.storage, ctx.settings)
+    try:
+        segment = await run_in_threadpool(get_or_404, session, Segment, segment_id)
+    except BaseException:
+        assert received.temp_path is not None
+        received.temp_path.unlink(missing_ok=True)
+        raise
     try:
         added = await run_in_threadpool(ingest_upload, ctx, session, segment, received, token)
     finally:
