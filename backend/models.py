@@ -188,6 +188,10 @@ class Comparison(Base):
     registration: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
     timings_s: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
     tube_summary: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
+    """The reference's tube geometry as the core measured it (its TubeProfile's summary)."""
+    scan_tube_summary: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
+    """The same measures of the aligned comparison scan: the tube as this run saw it
+    (migration 0004), so geometry can be followed run by run."""
     geometry: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
     """What the worker gave the core for each scan and what the core says it used
     (``ComparisonGeometryPublic``)."""
@@ -251,6 +255,12 @@ class Anomaly(Base):
     )
     reviewed_at: Mapped[datetime | None]
     review_note: Mapped[str] = mapped_column(sa.Text, default="")
+    track_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("anomaly_tracks.id", ondelete="SET NULL"), index=True
+    )
+    """The object this anomaly is one sighting of (migration 0004)."""
+    track_state: Mapped[str | None] = mapped_column(sa.String(16))
+    """new | persisting | growing (``TRACK_STATES``); None until the comparison is tracked."""
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
@@ -284,3 +294,83 @@ class WorkerHeartbeat(Base):
     queue: Mapped[str] = mapped_column(sa.String(200))
     started_at: Mapped[datetime] = mapped_column(default=utcnow)
     last_seen_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+# --- history (migration 0004) ----------------------------------------------------------
+
+TRACK_STATUSES = ("open", "gone", "accepted")
+"""open: seen in the segment's latest comparison; gone: a later comparison of the same
+reference no longer shows it; accepted: a new reference was chosen while it was open (the
+reference now holds it)."""
+TRACK_STATES = ("new", "persisting", "growing")
+"""What an anomaly is in its track: first seen, seen again, seen again and larger."""
+
+
+class AnomalyTrack(Base):
+    """One object followed through a segment's runs: the anomalies of successive comparisons
+    against the same reference that lie where it lay (``backend.services.history``)."""
+
+    __tablename__ = "anomaly_tracks"
+    __table_args__ = (_one_of("status", TRACK_STATUSES),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    segment_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("segments.id", ondelete="CASCADE"), index=True
+    )
+    reference_scan_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("scans.id", ondelete="SET NULL")
+    )
+    status: Mapped[str] = mapped_column(sa.String(16), default="open", index=True)
+    kind: Mapped[str] = mapped_column(sa.String(16))
+    """The kind of its latest anomaly."""
+    chainage_m: Mapped[float] = mapped_column(sa.Float)
+    centroid: Mapped[list[float]] = mapped_column(JSONType)
+    size_m: Mapped[float] = mapped_column(sa.Float)
+    """Largest bounding-box extent of its latest anomaly."""
+    max_deviation_m: Mapped[float] = mapped_column(sa.Float)
+    peak_deviation_m: Mapped[float] = mapped_column(sa.Float)
+    """The largest max deviation over all its anomalies."""
+    occurrences: Mapped[int] = mapped_column(sa.Integer, default=1)
+    first_comparison_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("comparisons.id", ondelete="SET NULL")
+    )
+    last_comparison_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("comparisons.id", ondelete="SET NULL")
+    )
+    ended_comparison_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("comparisons.id", ondelete="SET NULL")
+    )
+    """The comparison that no longer showed it (status gone)."""
+    reference_change_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("reference_changes.id", ondelete="SET NULL")
+    )
+    """The re-baselining that accepted it (status accepted)."""
+    first_seen_at: Mapped[datetime] = mapped_column(default=utcnow)
+    last_seen_at: Mapped[datetime] = mapped_column(default=utcnow)
+    ended_at: Mapped[datetime | None]
+
+
+class ReferenceChange(Base):
+    """A segment's reference replaced: by whom, why, and from which comparison. Rows are never
+    changed or deleted, so the old references and the reasons stay on record."""
+
+    __tablename__ = "reference_changes"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    segment_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("segments.id", ondelete="CASCADE"), index=True
+    )
+    previous_scan_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("scans.id", ondelete="SET NULL")
+    )
+    scan_id: Mapped[int | None] = mapped_column(sa.ForeignKey("scans.id", ondelete="SET NULL"))
+    comparison_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("comparisons.id", ondelete="SET NULL")
+    )
+    """The comparison accepted as the new reference (None: a scan chosen directly)."""
+    reason: Mapped[str] = mapped_column(sa.Text, default="")
+    changed_by: Mapped[str] = mapped_column(sa.String(200), default="")
+    changed_by_token_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("api_tokens.id", ondelete="SET NULL")
+    )
+    changed_at: Mapped[datetime] = mapped_column(default=utcnow)

@@ -24,6 +24,8 @@ TABLES = {
     "alarm_rules", "alarms", "webhook_endpoints", "webhook_messages", "webhook_attempts",
     # 0003: movers
     "movers",
+    # 0004: history
+    "anomaly_tracks", "reference_changes",
 }  # fmt: skip
 
 
@@ -89,6 +91,7 @@ def test_a_later_migration_can_chain_after_the_service_tables() -> None:
     assert revisions["0001"].down_revision is None
     assert revisions["0002"].down_revision == "0001"
     assert revisions["0003"].down_revision == "0002"
+    assert revisions["0004"].down_revision == "0003"
     assert len(script.get_heads()) == 1
 
 
