@@ -17,6 +17,9 @@ Role = Literal["mover", "operator", "admin"]
 ScanKind = Literal["reference", "comparison"]
 JobStatus = Literal["queued", "running", "done", "failed"]
 ReviewStatus = Literal["new", "acknowledged", "false_positive", "resolved"]
+TrackState = Literal["new", "persisting", "growing"]
+TrackStatus = Literal["open", "gone", "accepted"]
+SectionShape = Literal["circular", "rectangular", "unknown"]
 
 
 class _Public(BaseModel):
@@ -91,6 +94,7 @@ class SegmentCreate(BaseModel):
 
 class SegmentReference(BaseModel):
     scan_id: int
+    reason: str = Field(default="", max_length=10_000, description="Kept on record.")
 
 
 class SegmentPublic(_Public):
@@ -238,6 +242,9 @@ class ComparisonPublic(_Public):
     registration: dict[str, Any] | None
     timings_s: dict[str, Any] | None
     tube: dict[str, Any] | None = None
+    scan_tube: dict[str, Any] | None = Field(
+        default=None, description="The comparison scan's own tube geometry (same measures)."
+    )
     geometry: ComparisonGeometryPublic | None = None
     error: str | None
     trigger: str
@@ -287,6 +294,12 @@ class AnomalyPublic(_Public):
     reviewed_by: str | None
     reviewed_at: datetime | None
     review_note: str
+    track_id: int | None = Field(
+        default=None, description="The object this is one sighting of (GET /tracks/{id})."
+    )
+    track_state: TrackState | None = Field(
+        default=None, description="new | persisting | growing, against the previous run"
+    )
     created_at: datetime
 
 
@@ -303,6 +316,139 @@ class AnomalyReview(BaseModel):
         description="new | acknowledged | false_positive | resolved",
     )
     note: str = Field(default="", max_length=10_000)
+
+
+# --- history: tracks, reference changes, geometry over time, the tube's overview --------
+
+
+class AnomalyTrackPublic(_Public):
+    """One object followed through a segment's runs against one reference.
+
+    status: open (in the latest run), gone (a later run no longer shows it), accepted (a new
+    reference was chosen while it was open). The measures are its latest sighting's."""
+
+    id: int
+    segment_id: int
+    reference_scan_id: int | None
+    status: TrackStatus
+    kind: str
+    chainage_m: float
+    centroid: list[float]
+    size_m: float
+    max_deviation_m: float
+    peak_deviation_m: float
+    occurrences: int
+    first_comparison_id: int | None
+    last_comparison_id: int | None
+    ended_comparison_id: int | None
+    reference_change_id: int | None
+    first_seen_at: datetime
+    last_seen_at: datetime
+    ended_at: datetime | None
+    latest_state: TrackState | None = None
+
+
+class AnomalyTracksPublic(BaseModel):
+    data: list[AnomalyTrackPublic]
+    count: int
+
+
+class TrackEventPublic(BaseModel):
+    """One run in a track's life: the anomaly it showed, or the run that no longer showed it
+    (``gone``), or the reference change that accepted it (``accepted``)."""
+
+    state: Literal["new", "persisting", "growing", "gone", "accepted"]
+    comparison_id: int | None
+    scan_id: int | None
+    measured_at: datetime | None
+    anomaly: AnomalyPublic | None = None
+    reference_change_id: int | None = None
+
+
+class AnomalyTrackHistoryPublic(AnomalyTrackPublic):
+    timeline: list[TrackEventPublic]
+
+
+class RebaselineCreate(BaseModel):
+    """Accept a finished comparison's scan as the segment's new reference."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    comparison_id: int
+    reason: str = Field(
+        min_length=3, max_length=10_000, description="Why (maintenance done, ...): on record."
+    )
+
+
+class ReferenceChangePublic(_Public):
+    id: int
+    segment_id: int
+    previous_scan_id: int | None
+    scan_id: int | None
+    comparison_id: int | None
+    reason: str
+    changed_by: str
+    changed_at: datetime
+
+
+class ReferenceChangesPublic(BaseModel):
+    data: list[ReferenceChangePublic]
+    count: int
+
+
+class GeometryPointPublic(BaseModel):
+    """The tube's geometry as one scan saw it. Lengths in metres, gradient in per cent;
+    diameter and ovality only for circular sections, width and height for rectangular ones."""
+
+    source: Literal["reference", "comparison"]
+    comparison_id: int
+    scan_id: int
+    measured_at: datetime | None
+    section: SectionShape | None
+    diameter_m: float | None = None
+    ovality: float | None = None
+    width_m: float | None = None
+    height_m: float | None = None
+    gradient_percent: float | None = None
+    min_clearance_m: float | None = None
+
+
+class GeometryHistoryPublic(BaseModel):
+    segment_id: int
+    data: list[GeometryPointPublic]
+    count: int
+
+
+class LastRunPublic(BaseModel):
+    scan_id: int
+    mover_run_id: str | None
+    measured_at: datetime
+
+
+class SegmentOverviewPublic(BaseModel):
+    """One segment on the tube's chainage strip.
+
+    anomaly_counts: anomalies of its last comparisons (at most 8), oldest first; trend:
+    rising / falling / steady from the last two of them, none with fewer than two."""
+
+    segment: SegmentPublic
+    last_run: LastRunPublic | None
+    latest_comparison: ComparisonPublic | None
+    open_alarm_level: Literal["warning", "critical"] | None
+    open_alarm_id: int | None
+    open_tracks: int
+    new_tracks: int
+    growing_tracks: int
+    anomaly_counts: list[int]
+    trend: Literal["rising", "falling", "steady", "none"]
+
+
+class TubeOverviewPublic(BaseModel):
+    tube: TubePublic
+    chainage_start_m: float | None
+    chainage_end_m: float | None
+    open_alarms: int
+    segments: list[SegmentOverviewPublic]
 
 
 # --- viewer links and reports ----------------------------------------------------------

@@ -28,6 +28,7 @@ from backend.core.context import ServiceContext
 from backend.core.storage import sha256_of
 from backend.models import Anomaly, Artefact, Comparison, Scan, Segment, utcnow
 from backend.services.chainage import file_to_tube_m
+from backend.services.history import track_comparison
 from tubewatch.io.viewer import ViewerArtefact
 from tubewatch.scan.geometry import ScannerGeometry
 
@@ -190,6 +191,21 @@ def _viewer_artefact(result: Any, chainage_start_m: float) -> ViewerArtefact:
     )
 
 
+def _scan_tube_summary(result: Any, params: Any) -> dict[str, Any]:
+    """The tube as the comparison scan saw it (the core measures the reference's): the same
+    analysis on the aligned comparison, so the geometry can be followed run by run."""
+    from tubewatch.compare.tube import analyse_tube
+
+    profile = analyse_tube(
+        result.aligned_comparison.points,
+        params.tube,
+        chainage_origin_m=float(result.reference_origin[0]),
+    )
+    summary: dict[str, Any] = profile.summary()
+    summary["min_clearance_m"] = result.tube.min_clearance_m
+    return dict(_finite_or_none(summary))
+
+
 def _write_json(path: Path, data: Any) -> None:
     import json
 
@@ -277,6 +293,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
         viewer = ctx.storage.write("artefacts", ".npz", artefact.write)
         tube_json = _finite_or_none(result.tube.to_json_dict())
         tube_file = ctx.storage.write("artefacts", ".json", lambda p: _write_json(p, tube_json))
+        scan_tube = _scan_tube_summary(result, params)
     except TRANSIENT:
         raise
     except Exception as exc:  # bad data or a failing pipeline: the job fails with the reason
@@ -339,6 +356,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
                 registration=_finite_or_none(result.registration.to_json_dict()),
                 timings_s=_finite_or_none(dict(result.timings_s)),
                 tube_summary=tube_json["summary"],
+                scan_tube_summary=scan_tube,
                 geometry={
                     "stored": stored_geometry,
                     "used": {
@@ -359,6 +377,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
         session.execute(sa.delete(Anomaly).where(Anomaly.comparison_id == comparison_id))
         session.execute(sa.delete(Artefact).where(Artefact.comparison_id == comparison_id))
         session.add_all([*anomalies, *artefacts])
+        track_comparison(session, comparison_id)  # the same objects in earlier runs
         # The alarm and its webhook outbox rows commit with the result, or not at all.
         messages = on_comparison_done(session, comparison_id, anomalies, ctx.settings.public_url)
     log.info("comparison %s done: %d anomalies", comparison_id, len(anomalies))

@@ -105,7 +105,11 @@ def comparison_public(session: Session, comparison: Comparison) -> ComparisonPub
         or 0
     )
     return ComparisonPublic.model_validate(comparison).model_copy(
-        update={"anomaly_count": count, "tube": comparison.tube_summary}
+        update={
+            "anomaly_count": count,
+            "tube": comparison.tube_summary,
+            "scan_tube": comparison.scan_tube_summary,
+        }
     )
 
 

@@ -21,6 +21,7 @@ from backend.core.context import ServiceContext
 from backend.models import ApiToken, Comparison, Scan, Segment
 from backend.schemas import ScanPublic, ScanUploadPublic
 from backend.services.comparisons import comparison_public, new_comparison
+from backend.services.history import change_reference
 from backend.services.scanfiles import ScanFileInfo
 from tubewatch.scan.geometry import ScannerGeometry
 
@@ -132,7 +133,12 @@ def add_scan(
         session.flush()
         became_reference = kind == "reference"
         if became_reference:
-            segment.reference_scan_id = scan.id
+            why = (
+                "the segment's first scan"
+                if segment.reference_scan_id is None
+                else f"uploaded as kind=reference ({file.filename[:200]})"
+            )
+            change_reference(session, segment, scan, reason=why, token=token)
         note = ""
         if kind == "comparison":
             if segment.reference_scan_id is None:

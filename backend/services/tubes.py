@@ -66,11 +66,3 @@ def segment_public(session: Session, segment: Segment) -> SegmentPublic:
             "latest_comparison_id": latest,
         }
     )
-
-
-def set_reference(segment: Segment, scan: Scan) -> None:
-    if scan.segment_id != segment.id:
-        raise ServiceError(
-            422, f"scan {scan.id} belongs to segment {scan.segment_id}, not {segment.id}"
-        )
-    segment.reference_scan_id = scan.id

@@ -7,6 +7,7 @@ from backend.api.routes import (
     anomalies,
     comparisons,
     health,
+    history,
     movers,
     reports,
     scans,
@@ -21,5 +22,5 @@ from backend.api.routes import (
 api_router = APIRouter(prefix="/api/v1")
 for module in (health, tokens, movers, tubes, segments, scans, comparisons, anomalies):
     api_router.include_router(module.router)
-for module in (viewer, reports, stream, alarms, webhooks):
+for module in (viewer, reports, stream, alarms, webhooks, history):
     api_router.include_router(module.router)

@@ -29,8 +29,9 @@ from backend.schemas import (
     TubeInfoPublic,
 )
 from backend.services.comparisons import comparison_public, enqueue, new_comparison
+from backend.services.history import change_reference
 from backend.services.scans import scan_public
-from backend.services.tubes import segment_public, set_reference
+from backend.services.tubes import segment_public
 from backend.services.uploads import ingest_upload, receive_upload
 
 router = APIRouter(prefix="/segments", tags=["segments"])
@@ -67,12 +68,14 @@ def read(session: SessionDep, _: OperatorUser, segment_id: int) -> SegmentPublic
 
 
 @router.put("/{segment_id}/reference", response_model=SegmentPublic)
-def change_reference(
-    session: SessionDep, _: AdminUser, segment_id: int, data: SegmentReference
+def put_reference(
+    session: SessionDep, token: AdminUser, segment_id: int, data: SegmentReference
 ) -> SegmentPublic:
-    """Make one of the segment's earlier scans its current reference."""
+    """Make one of the segment's earlier scans its current reference (kept on record, with
+    ``reason``; ``POST .../rebaseline`` accepts a finished comparison instead)."""
     segment = get_or_404(session, Segment, segment_id)
-    set_reference(segment, get_or_404(session, Scan, data.scan_id))
+    scan = get_or_404(session, Scan, data.scan_id)
+    change_reference(session, segment, scan, reason=data.reason, token=token)
     session.commit()
     return segment_public(session, segment)
 
