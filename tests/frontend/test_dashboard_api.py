@@ -158,9 +158,12 @@ def test_deviation_profile_shows_the_anomalies(served: Served) -> None:
 def test_tube_profile_is_in_tube_chainage(served: Served) -> None:
     with served.http() as http:
         t = http.get(f"/api/v1/comparisons/{served.comparison['id']}/tube-profile").json()
-    assert len(t["chainage_m"]) == len(t["diameter_m"]) == len(t["gradient_percent"]) > 5
+    assert len(t["chainage_m"]) == len(t["width_m"]) == len(t["gradient_percent"]) > 5
     assert all(0.0 <= c <= 15.0 for c in t["chainage_m"] if c is not None)
-    assert 2.0 < np.nanmean([d for d in t["diameter_m"] if d is not None]) < 2.5
+    # The demo corridor is a box 2.2 m wide: a width, and no diameter or ovality.
+    assert t["section"] == "rectangular"
+    assert 2.15 < np.nanmean([w for w in t["width_m"] if w is not None]) < 2.25
+    assert all(d is None for d in t["diameter_m"]) and all(o is None for o in t["ovality"])
 
 
 def test_the_page_is_served_locally_with_a_strict_policy(served: Served) -> None:

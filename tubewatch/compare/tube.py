@@ -6,6 +6,14 @@ trimmed iteratively so fixtures do not bend it); its centre traces the centrelin
 in z is the gradient. Ovality is (D_max - D_min) / D_mean over angular sectors of the radius
 about that centre. A vehicle envelope, a circle in the cross-section, must stay empty: any point
 inside it is a critical anomaly whatever the reference says.
+
+Not every section is round: a corridor is a box. Each step is also fitted with an axis-aligned
+rectangle (each side the median of the points nearest to it, sides the scan did not cover left
+out), and the step is circular or rectangular by whichever fit's median residual is less than
+half the other's. The profile takes the section most steps have; diameter and ovality are
+reported for circular sections only, width and height (where both opposite sides were seen) for
+rectangular ones, and a rectangular section's centreline follows its floor (its ceiling if the
+floor was not seen).
 """
 
 from __future__ import annotations
@@ -31,6 +39,9 @@ class TubeParams(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
+    side_inlier_m: float = 0.05
+    """Points this close to a side of the rectangle fit lie on it (fixtures stand farther out)."""
+
     step_m: float = 1.0
     """Chainage step of the profiles."""
     sectors: int = 36
@@ -48,6 +59,9 @@ class TubeProfile:
     chainage_m: (S,) step centres in the tube's chainage.  centre_yz_m: (S, 2).
     diameter_m, ovality: (S,).  gradient_percent: (S,) slope of the centreline's z.
     fit_rms_m: (S,) RMS radial residual of the circle fit (large: not a circular tube).
+    section: "circular", "rectangular" or "unknown": what most steps are. diameter_m and ovality
+        are NaN unless circular; width_m and height_m: (S,), NaN unless rectangular (and where
+        a pair of opposite sides was not seen).
     """
 
     chainage_m: NDArray[np.float64]
@@ -59,6 +73,16 @@ class TubeProfile:
     mean_gradient_percent: float
     envelope_points: int = 0
     min_clearance_m: float | None = None
+    section: str = "circular"
+    width_m: NDArray[np.float64] | None = None
+    height_m: NDArray[np.float64] | None = None
+
+    def _sides(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        empty = np.full(len(self.chainage_m), np.nan)
+        return (
+            self.width_m if self.width_m is not None else empty,
+            self.height_m if self.height_m is not None else empty,
+        )
 
     def summary(self) -> dict:
         def stat(a: NDArray[np.float64]) -> dict:
@@ -71,7 +95,11 @@ class TubeProfile:
                 "max": float(a[ok].max()),
             }
 
+        width, height = self._sides()
         return {
+            "section": self.section,
+            "width_m": stat(width),
+            "height_m": stat(height),
             "steps": int(len(self.chainage_m)),
             "step_m": float(np.diff(self.chainage_m).mean()) if len(self.chainage_m) > 1 else None,
             "gradient_percent": self.mean_gradient_percent,
@@ -86,8 +114,12 @@ class TubeProfile:
         def clean(a: NDArray[np.float64]) -> list:
             return [None if not np.isfinite(v) else float(v) for v in np.ravel(a)]
 
+        width, height = self._sides()
         return {
             "summary": self.summary(),
+            "section": self.section,
+            "width_m": clean(width),
+            "height_m": clean(height),
             "chainage_m": clean(self.chainage_m),
             "centre_y_m": clean(self.centre_yz_m[:, 0]),
             "centre_z_m": clean(self.centre_yz_m[:, 1]),
@@ -136,6 +168,10 @@ def analyse_tube(
     diam = np.full(n_steps, np.nan)
     oval = np.full(n_steps, np.nan)
     rms = np.full(n_steps, np.nan)
+    width = np.full(n_steps, np.nan)
+    height = np.full(n_steps, np.nan)
+    box_centres = np.full((n_steps, 2), np.nan)
+    shapes = np.full(n_steps, "", dtype=object)
     for s in range(n_steps):
         sel = order[bounds[s] : bounds[s + 1]]
         if len(sel) < params.min_points:
@@ -157,6 +193,27 @@ def analyse_tube(
         okd = (cnt[:half] > 10) & (cnt[half : 2 * half] > 10)
         if okd.sum() >= 3:
             oval[s] = float((d[okd].max() - d[okd].min()) / d[okd].mean())
+        box = fit_rectangle(yz, params.side_inlier_m)
+        circle_residual = float(np.median(np.abs(np.linalg.norm(yz - c, axis=1) - r)))
+        shapes[s] = section_of(circle_residual, box.median_residual_m)
+        y_lo, y_hi, z_lo, z_hi = box.sides_m
+        width[s], height[s] = y_hi - y_lo, z_hi - z_lo
+        floor_or_ceiling = z_lo if np.isfinite(z_lo) else z_hi
+        box_centres[s] = (0.5 * (y_lo + y_hi), floor_or_ceiling)
+    fitted = [str(v) for v in shapes if v]
+    section = max(set(fitted), key=fitted.count) if fitted else "unknown"
+    if fitted and fitted.count(section) < 0.6 * len(fitted):
+        section = "unknown"
+    if section == "rectangular":
+        centres = box_centres
+        diam[:] = np.nan
+        oval[:] = np.nan
+    else:
+        width[:] = np.nan
+        height[:] = np.nan
+        if section == "unknown":
+            diam[:] = np.nan
+            oval[:] = np.nan
     mid = 0.5 * (edges[:-1] + edges[1:])
     grad = np.full(n_steps, np.nan)
     ok = np.isfinite(centres[:, 1])
@@ -174,7 +231,65 @@ def analyse_tube(
         gradient_percent=grad,
         fit_rms_m=rms,
         mean_gradient_percent=mean_grad,
+        section=section,
+        width_m=width,
+        height_m=height,
     )
+
+
+@dataclass(frozen=True)
+class RectangleFit:
+    """An axis-aligned rectangle through a cross-section's walls.
+
+    sides_m: (y_lo, y_hi, z_lo, z_hi), metres; NaN for a side the points do not cover.
+    median_residual_m: median distance of all points to their nearest side.
+    """
+
+    sides_m: tuple[float, float, float, float]
+    median_residual_m: float
+
+
+def fit_rectangle(
+    yz: NDArray[np.float64], inlier_m: float = 0.05, iterations: int = 4
+) -> RectangleFit:
+    """Fit the sides of a box section to points (N, 2): each side is the median coordinate of
+    the points nearest to it within ``inlier_m``; a side whose points cover less than half of
+    the span between the two sides across it (10 bins) was not seen, and is NaN."""
+    sides = np.concatenate([np.quantile(yz, [0.02, 0.98], axis=0).T.ravel()])  # y lo hi z lo hi
+    axis_of = (0, 0, 1, 1)
+    for _ in range(iterations):
+        dist = np.stack([np.abs(yz[:, axis_of[k]] - sides[k]) for k in range(4)], axis=1)
+        dist[:, ~np.isfinite(sides)] = np.inf
+        nearest = np.argmin(dist, axis=1)
+        on_side = dist[np.arange(len(yz)), nearest] < inlier_m
+        for k in range(4):
+            if not np.isfinite(sides[k]):
+                continue
+            sel = on_side & (nearest == k)
+            across = 1 - axis_of[k]
+            lo, hi = sides[2 * across], sides[2 * across + 1]
+            if not (np.isfinite(lo) and np.isfinite(hi)) or sel.sum() < 20:
+                sides[k] = np.nan if sel.sum() < 20 else float(np.median(yz[sel, axis_of[k]]))
+                continue
+            bins = np.floor((yz[sel, across] - lo) / max(hi - lo, 1e-6) * 10).astype(int)
+            covered = len(np.unique(bins[(bins >= 0) & (bins < 10)]))
+            sides[k] = float(np.median(yz[sel, axis_of[k]])) if covered >= 5 else np.nan
+    dist = np.stack([np.abs(yz[:, axis_of[k]] - sides[k]) for k in range(4)], axis=1)
+    dist[:, ~np.isfinite(sides)] = np.inf
+    nearest_m = dist.min(axis=1)
+    residual = float(np.median(nearest_m)) if np.isfinite(nearest_m).any() else float("inf")
+    y_lo, y_hi, z_lo, z_hi = (float(v) for v in sides)
+    return RectangleFit((y_lo, y_hi, z_lo, z_hi), residual)
+
+
+def section_of(circle_residual_m: float, rectangle_residual_m: float) -> str:
+    """"circular" or "rectangular" when that fit's median residual is under half the other's,
+    else "unknown"."""
+    if circle_residual_m < 0.5 * rectangle_residual_m:
+        return "circular"
+    if rectangle_residual_m < 0.5 * circle_residual_m:
+        return "rectangular"
+    return "unknown"
 
 
 def envelope_intrusions(
