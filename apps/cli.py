@@ -10,55 +10,44 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from tubewatch.scan.types import ProgressFn
+from apps.conventions import (
+    EXIT_CODES_HELP,
+    Exit,
+    HelpFormatter,
+    add_json_options,
+    emit_json,
+    fail,
+    json_targets,
+    progress_bar,
+    version_text,
+)
 
 if TYPE_CHECKING:  # imported where used, so the commands start fast
     from tubewatch.compare.pipeline import ComparisonResult, PipelineParams
+    from tubewatch.io.viewer import ViewerArtefact
     from tubewatch.scan.geometry import ScannerGeometry
 
+__all__ = ["build_parser", "format_summary", "main", "progress_bar"]
+
 SERVICE_COMMANDS = {"serve", "token", "worker", "migrate"}
-
-
-@contextmanager
-def progress_bar(desc: str, enabled: bool = True) -> Iterator[ProgressFn]:
-    """A tqdm bar driven by ``on_progress(fraction, stage)`` callbacks (to stderr)."""
-    from tqdm import tqdm
-
-    bar = tqdm(
-        total=1000,
-        desc=desc,
-        disable=not enabled,
-        file=sys.stderr,
-        bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}",
-    )
-
-    def update(fraction: float, stage: str) -> None:
-        target = int(round(1000 * min(max(fraction, 0.0), 1.0)))
-        if target > bar.n:
-            bar.update(target - bar.n)
-        bar.set_postfix_str(stage, refresh=False)
-
-    try:
-        yield update
-    finally:
-        bar.close()
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
     from tubewatch.io import PointCloudFormatError, describe
 
     try:
-        info = describe(Path(args.file))
+        info = describe(Path(args.file), format=args.format)
     except (PointCloudFormatError, OSError) as exc:
-        print(f"tubewatch info: {args.file}: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(info.to_dict()) if args.json else str(info))
-    return 0
+        return fail("info", f"{args.file}: {exc}", Exit.BAD_INPUT)
+    targets = json_targets(args)
+    if "-" not in targets:
+        print(str(info))
+    emit_json(info.to_dict(), targets)
+    return Exit.OK
 
 
 def _pipeline_params(args: argparse.Namespace) -> PipelineParams:
@@ -119,17 +108,21 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     from tubewatch.compare.pipeline import compare
     from tubewatch.io import PointCloudFormatError, read_point_cloud
 
+    for out in (args.las, args.ply):
+        suffixes = (".las", ".laz") if out is args.las else (".ply",)
+        if out and Path(out).suffix.lower() not in suffixes:
+            return fail(
+                "compare", f"{out}: the name must end in {' or '.join(suffixes)}", Exit.USAGE
+            )
     try:
-        reference = read_point_cloud(Path(args.reference))
-        comparison = read_point_cloud(Path(args.comparison))
+        reference = read_point_cloud(Path(args.reference), format=args.format)
+        comparison = read_point_cloud(Path(args.comparison), format=args.format)
     except (PointCloudFormatError, OSError) as exc:
-        print(f"tubewatch compare: {exc}", file=sys.stderr)
-        return 2
+        return fail("compare", str(exc), Exit.BAD_INPUT)
     try:
         ref_geom, cmp_geom = _geometries(args)
     except (ValueError, ValidationError) as exc:
-        print(f"tubewatch compare: {exc}", file=sys.stderr)
-        return 2
+        return fail("compare", str(exc), Exit.BAD_INPUT)
     params = _pipeline_params(args)
     with progress_bar("compare", not args.quiet) as on_progress:
         result = compare(
@@ -140,15 +133,42 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             comparison_geometry=cmp_geom,
             on_progress=on_progress,
         )
-    if args.json:
-        Path(args.json).write_text(json.dumps(result.to_json_dict(), indent=1))
+    targets = json_targets(args)
+    emit_json(result.to_json_dict(), targets)
     if args.png:
         from apps.report import render_comparison_png
 
         render_comparison_png(result, Path(args.png))
-    if not args.json or args.verbose:
-        print(format_summary(result))
-    return 0
+    for out in (args.las, args.ply):
+        if out:
+            from tubewatch.io.export import write_comparison
+
+            write_comparison(
+                out, comparison_artefact(result), {a.id: a.kind for a in result.anomalies}
+            )
+    if not targets or args.verbose:
+        # With JSON on stdout, the summary goes to stderr so stdout stays one JSON document.
+        print(format_summary(result), file=sys.stderr if "-" in targets else sys.stdout)
+    if args.fail_on_anomaly and result.anomalies:
+        return Exit.ANOMALIES
+    return Exit.OK
+
+
+def comparison_artefact(result: ComparisonResult) -> ViewerArtefact:
+    """A core result as the artefact the exports and the viewer read (segment frame)."""
+    from tubewatch.io.viewer import ViewerArtefact
+
+    return ViewerArtefact(
+        reference_points=result.reference_points,
+        comparison_points=result.aligned_comparison.points,
+        reference_deviation_m=result.reference_deviation_m,
+        comparison_deviation_m=result.comparison_deviation_m,
+        reference_labels=result.reference_labels,
+        comparison_labels=result.comparison_labels,
+        origin=result.reference_origin,
+        T_reference_comparison=result.registration.T_reference_comparison,
+        chainage_start_m=float(result.reference_origin[0]),
+    )
 
 
 def format_summary(result: ComparisonResult) -> str:
@@ -170,10 +190,18 @@ def format_summary(result: ComparisonResult) -> str:
             f"{a.max_deviation_m * 1000:.0f} mm  {a.n_points} pts  {a.severity}"
         )
     summ = result.tube.summary()
-    d = summ["diameter_m"]["mean"]
+    d, w, h = (summ.get(k, {}).get("mean") for k in ("diameter_m", "width_m", "height_m"))
+    section = summ.get("section", "circular")
+    if section == "rectangular":
+        shape = "rectangular section " + (f"{w:.3f} m wide" if w else "(width not seen)")
+        shape += f", {h:.3f} m high" if h else ""
+    elif d:
+        shape = f"circular section, mean diameter {d:.3f} m"
+    else:
+        shape = f"{section} section, no cross-section measures"
+    gradient = summ["gradient_percent"]
     lines.append(
-        f"tube: gradient {summ['gradient_percent']:+.3f} %, "
-        + (f"mean circle-fit diameter {d:.3f} m" if d else "no cross-section fit")
+        f"tube: gradient {gradient:+.3f} %, {shape}" if gradient == gradient else f"tube: {shape}"
     )
     lines.append("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in result.timings_s.items()))
     return "\n".join(lines)
@@ -191,21 +219,53 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(args)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tubewatch", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+def _formats() -> list[str]:
+    from tubewatch.io import FORMATS
 
-    p = sub.add_parser("info", help="what a point-cloud file holds")
+    return list(FORMATS)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tubewatch",
+        description=__doc__.splitlines()[0],
+        epilog=EXIT_CODES_HELP,
+        formatter_class=HelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=version_text())
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def command(name: str, help: str) -> argparse.ArgumentParser:
+        return sub.add_parser(
+            name, help=help, formatter_class=HelpFormatter, epilog=EXIT_CODES_HELP
+        )
+
+    p = command("info", "what a point-cloud file holds")
     p.add_argument("file")
-    p.add_argument("--json", action="store_true", help="print a JSON object")
+    p.add_argument("--format", choices=_formats(), help="the file's format (default: its suffix)")
+    add_json_options(p)
     p.set_defaults(func=_cmd_info)
 
-    p = sub.add_parser("compare", help="compare a comparison scan with its reference")
+    p = command("compare", "compare a comparison scan with its reference")
     p.add_argument("reference")
     p.add_argument("comparison")
     p.add_argument("--threshold", type=float, default=0.02, help="change threshold, metres")
-    p.add_argument("--json", metavar="OUT", help="write the result as JSON")
+    p.add_argument("--format", choices=_formats(), help="both files' format (default: suffix)")
+    add_json_options(p, legacy_file=True)
     p.add_argument("--png", metavar="OUT", help="write a picture (Fig. 15 colours)")
+    p.add_argument(
+        "--las",
+        metavar="OUT",
+        help="write the aligned comparison and the reference as LAS 1.4 (.las or .laz) with "
+        "extra dimensions deviation_m, label (0 unchanged, 1 appeared, 2 missing, 3 displaced), "
+        "anomaly and source",
+    )
+    p.add_argument("--ply", metavar="OUT", help="the same as PLY with scalar fields")
+    p.add_argument(
+        "--fail-on-anomaly",
+        action="store_true",
+        help="exit with 1 when anomalies were found (for scripts and CI)",
+    )
     p.add_argument(
         "--sensor-axis",
         type=float,
@@ -233,11 +293,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     from apps.simulate_cli import add_simulate_arguments
 
-    p = sub.add_parser("simulate", help="simulate a reference and a comparison run")
+    p = command("simulate", "simulate a reference and a comparison run")
     add_simulate_arguments(p)
     p.set_defaults(func=_cmd_simulate)
 
-    p = sub.add_parser("demo", help="the main job on the embedded default")
+    p = command("demo", "the main job on the embedded default")
     p.add_argument("--out", default="demo-out", help="folder for the demo's files")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--core-only", action="store_true", help="no service: simulate and compare only")
@@ -266,7 +326,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return int(viewer_main(args_list[1:]) or 0)
     parser = build_parser()
-    args = parser.parse_args(args_list)
+    args = parser.parse_args(args_list)  # a usage error exits with 2 (argparse's own code)
     return int(args.func(args) or 0)
 
 

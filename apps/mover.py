@@ -51,6 +51,11 @@ DEFAULT_STREAM_PATH = "/api/v1/stream/mover"
 """Where the server's WebSocket route listens when --server names only the host."""
 DEFAULT_MAX_BUFFERED_BYTES = 256 * 1024 * 1024
 """Unacknowledged frames held at most (about 7 minutes of 3750-beam lines at 20 Hz)."""
+SIMULATED_RUN_MARGIN_M = 0.8
+"""A simulated run starts this far before its scene and ends this far beyond it: the server
+stores a segment only when the run covered it and the overlap beyond both ends (0.5 m), so a
+run exactly as long as its segment would leave it partial and store nothing. The scene's walls
+run 1 m beyond its ends (SceneParams.margin_m), so the scanner still sees a tube there."""
 
 
 class StreamError(RuntimeError):
@@ -476,9 +481,15 @@ class MoverOptions(BaseModel):
 
 def build_mover_parser() -> argparse.ArgumentParser:
     """The ``tubewatch mover`` options (main_mover parses a list of strings with it)."""
+    from apps.conventions import EXIT_CODES_HELP, HelpFormatter, add_json_options
+    from apps.simulate_cli import add_scene_arguments
+
     parser = argparse.ArgumentParser(
         prog="tubewatch mover",
-        description="Stream a run (simulated or from a ROS bag) to a TubeWatch server.",
+        description="Stream a run (simulated or from a ROS bag) to a TubeWatch server, then "
+        "say which segments it stored and which it left partial, and why.",
+        epilog=EXIT_CODES_HELP,
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("--server", required=True, help="server URL, http(s):// or ws(s)://")
     parser.add_argument(
@@ -491,7 +502,9 @@ def build_mover_parser() -> argparse.ArgumentParser:
     source.add_argument("--simulate", action="store_true", help="stream a simulated run")
     source.add_argument("--rosbag", type=Path, metavar="FILE", help="replay a ROS1/ROS2 bag")
     parser.add_argument(
-        "--speed",
+        "--pace",
+        "--speed",  # the old spelling
+        dest="speed",
         type=float,
         default=None,
         metavar="FACTOR",
@@ -500,15 +513,24 @@ def build_mover_parser() -> argparse.ArgumentParser:
     parser.add_argument("--run-id", default=None, help="resume or name a run (default: new)")
     parser.add_argument("--scan-topic", default=None, help="LaserScan topic (bag)")
     parser.add_argument("--odom-topic", default=None, help="Odometry topic (bag)")
-    parser.add_argument("--max-reconnects", type=int, default=10)
-    sim = parser.add_argument_group("simulator options (with --simulate)")
-    sim.add_argument("--seed", type=int, default=0)
-    sim.add_argument("--scene", choices=["corridor", "tube"], default="corridor")
-    sim.add_argument("--length-m", type=float, default=None, help="scene length")
-    sim.add_argument("--chainage-m", type=float, default=0.0, help="chainage of the scene start")
-    sim.add_argument("--mover-speed-mps", type=float, default=0.3)
-    sim.add_argument("--rotation-hz", type=float, default=20.0)
-    sim.add_argument("--start-time-s", type=float, default=0.0, help="time of the first line")
+    parser.add_argument(
+        "--max-reconnects", type=int, default=10, help="failed connections before giving up"
+    )
+    add_json_options(parser)
+    sim = parser.add_argument_group(
+        "simulator options (with --simulate; the run starts and ends "
+        f"{SIMULATED_RUN_MARGIN_M:g} m beyond the scene, so it covers a segment of the scene's "
+        "length)"
+    )
+    add_scene_arguments(sim)
+    sim.add_argument(
+        "--start-time",
+        "--start-time-s",
+        dest="start_time_s",
+        type=float,
+        default=0.0,
+        help="time of the first line, s",
+    )
     return parser
 
 
@@ -534,6 +556,19 @@ def _options(args: MoverOptions | Sequence[str] | Mapping[str, Any] | Any) -> Mo
     return MoverOptions.model_validate(vars(args))
 
 
+def simulated_mover(length_m: float, speed_mps: float, start_time_s: float = 0.0) -> Any:
+    """The mover of a simulated run over a scene of ``length_m``: from
+    SIMULATED_RUN_MARGIN_M before it to as far beyond it."""
+    from tubewatch.simulate import MoverParams
+
+    return MoverParams(
+        speed_mps=speed_mps,
+        start_time_s=start_time_s,
+        start_m=-SIMULATED_RUN_MARGIN_M,
+        end_m=length_m + SIMULATED_RUN_MARGIN_M,
+    )
+
+
 async def _stream(options: MoverOptions, stream_options: dict[str, Any]) -> StreamResult:
     if options.rosbag is not None:
         return await stream_rosbag(
@@ -546,37 +581,88 @@ async def _stream(options: MoverOptions, stream_options: dict[str, Any]) -> Stre
             run_id=options.run_id,
             **stream_options,
         )
-    from tubewatch.simulate import MoverParams, SceneParams, SensorParams
+    from tubewatch.simulate import SceneParams, SensorParams
 
     scene_values: dict[str, Any] = {"kind": options.scene, "chainage_m": options.chainage_m}
     if options.length_m is not None:
         scene_values["length_m"] = options.length_m
+    scene = SceneParams.model_validate(scene_values)
     return await stream_simulated(
         options.server,
         options.token,
         options.tube,
-        scene=SceneParams.model_validate(scene_values),
+        scene=scene,
         sensor=SensorParams(rotation_hz=options.rotation_hz),
-        mover=MoverParams(speed_mps=options.mover_speed_mps, start_time_s=options.start_time_s),
+        mover=simulated_mover(scene.length_m, options.mover_speed_mps, options.start_time_s),
         seed=options.seed,
         run_id=options.run_id,
         **stream_options,
     )
 
 
+def api_url(server_url: str, path: str) -> str:
+    """An API URL on the server a stream URL names: ws(s) becomes http(s), the stream's path
+    is replaced by ``path`` (under /api/v1)."""
+    parts = urlsplit(server_url)
+    scheme = {"ws": "http", "wss": "https", "http": "http", "https": "https"}[parts.scheme]
+    prefix = parts.path.removesuffix("/stream/mover").rstrip("/")
+    if not prefix.endswith("/api/v1"):
+        prefix = prefix.removesuffix("/") + "/api/v1"
+    return urlunsplit((scheme, parts.netloc, prefix + path, "", ""))
+
+
+def fetch_run_report(server_url: str, token: str, run_id: str) -> dict[str, Any]:
+    """What the server stored of a run (``GET /api/v1/runs/{id}``); raises on any failure."""
+    import httpx
+
+    response = httpx.get(
+        api_url(server_url, f"/runs/{run_id}"),
+        headers={"Authorization": f"Bearer {token}"},
+        timeout=30.0,
+    )
+    response.raise_for_status()
+    report: dict[str, Any] = response.json()
+    return report
+
+
+def describe_report(report: dict[str, Any]) -> list[str]:
+    """Lines saying which segments a run stored and which it left partial, and why."""
+    lines = []
+    for seg in report.get("segments", []):
+        if seg.get("stored"):
+            queued = seg.get("comparison_id")
+            what = f"comparison {queued} queued" if queued else f"its {seg.get('kind', 'scan')}"
+            lines.append(f"  segment {seg['name']}: stored as scan {seg.get('scan_id')} ({what})")
+        elif seg.get("partial"):
+            lines.append(f"  segment {seg['name']}: left partial, not stored: {seg.get('reason')}")
+        else:
+            lines.append(f"  segment {seg['name']}: not stored: {seg.get('note', '')}")
+    if report.get("warning"):
+        lines.append(f"  {report['warning']}")
+    return lines
+
+
 def main_mover(args: MoverOptions | Sequence[str] | Mapping[str, Any] | Any) -> int:
     """Run ``tubewatch mover``; args: the command's argv after "mover", or parsed options
     (a MoverOptions, a mapping, or an argparse namespace with the same names).
 
-    Returns the exit code: 0 when the whole run is stored, 1 when it is not, 2 for bad options.
+    Returns the exit code (apps.conventions): 0 when the run is stored and stored something,
+    2 for bad options, 3 for a bag that cannot be read, 4 when the run could not be delivered
+    or the server stored none of its segments.
     """
+    from apps.conventions import Exit, emit_json
     from tubewatch.io.rosbag import RosbagError
 
+    json_to: list[str] = []
+    if isinstance(args, Sequence) and not isinstance(args, str):
+        parsed = build_mover_parser().parse_args(list(args))
+        json_to = [t for t in (parsed.json, parsed.json_out) if t]
+        args = vars(parsed)
     try:
         options = _options(args)
     except ValueError as err:
         print(f"mover: bad options: {err}", file=sys.stderr)
-        return 2
+        return Exit.USAGE
     stream_options: dict[str, Any] = {
         "speed_factor": options.speed,
         "max_reconnects": options.max_reconnects,
@@ -584,12 +670,45 @@ def main_mover(args: MoverOptions | Sequence[str] | Mapping[str, Any] | Any) -> 
     }
     try:
         result = asyncio.run(_stream(options, stream_options))
-    except (StreamError, RosbagError, FileNotFoundError, ValueError) as err:
+    except (RosbagError, FileNotFoundError) as err:
         print(f"mover: {err}", file=sys.stderr)
-        return 1
+        return Exit.BAD_INPUT
+    except (StreamError, ValueError) as err:
+        print(f"mover: {err}", file=sys.stderr)
+        return Exit.NOT_FINISHED
+    out = sys.stderr if "-" in json_to else sys.stdout
     print(
-        f"mover: run {result.run_id} stored: {result.last_sequence} frames, "
+        f"mover: run {result.run_id} delivered: {result.last_sequence} frames, "
         f"{result.bytes_sent / 1e6:.1f} MB sent, {result.frames_resent} resent, "
-        f"{result.reconnects} reconnects, {result.duration_s:.1f} s"
+        f"{result.reconnects} reconnects, {result.duration_s:.1f} s",
+        file=out,
     )
-    return 0
+    code = Exit.OK
+    report: dict[str, Any] | None = None
+    try:
+        report = fetch_run_report(options.server, options.token, result.run_id)
+    except Exception as err:  # the run is stored; only the report is missing
+        print(f"mover: could not read what the server stored of the run: {err}", file=sys.stderr)
+    if report is not None:
+        print(
+            f"mover: the server stored {report.get('segments_done', 0)} segment(s), left "
+            f"{report.get('segments_partial', 0)} partial",
+            file=out,
+        )
+        for line in describe_report(report):
+            print(line, file=out)
+        if not report.get("segments_done"):
+            code = Exit.NOT_FINISHED
+    emit_json(
+        {
+            "run_id": result.run_id,
+            "frames": result.last_sequence,
+            "bytes_sent": result.bytes_sent,
+            "frames_resent": result.frames_resent,
+            "reconnects": result.reconnects,
+            "duration_s": result.duration_s,
+            "server": report,
+        },
+        json_to,
+    )
+    return int(code)

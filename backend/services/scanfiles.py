@@ -9,9 +9,11 @@ from typing import Any
 
 import numpy as np
 
+from tubewatch.io import FORMATS
 from tubewatch.scan.types import PointCloud
 
-SUPPORTED_SUFFIXES = (".pcd", ".ply", ".las", ".laz", ".npz")
+SUPPORTED_SUFFIXES = tuple(f".{name}" for name in FORMATS)
+"""Every format the core reads (E57 and XYZ/ASCII included)."""
 
 
 class ScanFileError(ValueError):

@@ -142,6 +142,8 @@ class CutSegment:
     name: str
     partial: bool
     cloud: Any  # tubewatch.scan.types.PointCloud, local to the segment start
+    reason: str = ""
+    """Why a partial segment is partial, in words an operator reads."""
 
 
 @dataclass
@@ -254,7 +256,8 @@ class RunIngest:
             cut += self.segmenter.flush()
         for seg in cut:
             sid, name = self.segments[seg.index][:2]
-            self._store(CutSegment(sid, name, seg.partial, seg.cloud))
+            reason = self._partial_reason(seg, mover_chainage_m, ended) if seg.partial else ""
+            self._store(CutSegment(sid, name, seg.partial, seg.cloud, reason))
         with self._lock:
             self.state["points"] = self.state.get("points", 0) + len(chunk)
             self.state["scan_lines"] = self.state.get("scan_lines", 0) + lines
@@ -265,6 +268,28 @@ class RunIngest:
                 self.segments[i][0] for i in self.segmenter.open_segment_indices
             ]
             self.state["updated_at"] = _now()
+
+    def _partial_reason(self, seg: Any, mover_chainage_m: float | None, ended: bool) -> str:
+        """Why the segmenter left a segment partial (tubewatch.scan.segmenter's two cases)."""
+        start, end, overlap = seg.start_chainage_m, seg.end_chainage_m, seg.overlap_m
+        forward = self.header.direction > 0
+        near, far = (start, end) if forward else (end, start)
+        need = far + overlap if forward else far - overlap
+        began = self.header.start_chainage_m
+        reasons = []
+        if (began > near) if forward else (began < near):
+            reasons.append(
+                f"the run began at {began:.3f} m, inside the segment ({start:g} to {end:g} m), "
+                "so its start is missing"
+            )
+        if ended:
+            at = f"at {mover_chainage_m:.3f} m" if mover_chainage_m is not None else ""
+            reasons.append(
+                f"the run ended {at} before {need:.3f} m (the segment's end {far:g} m "
+                f"{'plus' if forward else 'minus'} the {overlap:g} m overlap registration "
+                "needs)"
+            )
+        return "; ".join(reasons) or "not covered from boundary to boundary"
 
     def _watermark_chainage(self) -> float:
         """Chainage of the oldest line still pending: no later point lies behind it."""
@@ -291,9 +316,14 @@ class RunIngest:
             "partial": cut.partial,
             "cut_at": _now(),
         }
+        if len(cut.cloud):
+            x = cut.cloud.points[:, 0].astype(np.float64) + float(cut.cloud.origin[0])
+            entry["covered_m"] = [round(float(x.min()), 3), round(float(x.max()), 3)]
         with self._lock:
             if cut.partial:
-                entry.update(stored=False, note="partial: not covered boundary to boundary")
+                entry.update(
+                    stored=False, reason=cut.reason, note=f"partial, not stored: {cut.reason}"
+                )
                 done.setdefault(key, entry)
                 return
             if done.get(key, {}).get("stored"):
@@ -497,6 +527,7 @@ class RunRegistry:
                 "tube_id": tube_id,
                 "started_at": _now(),
                 "source": header.source,
+                "token_id": token_id,
                 "segments": {},
             }
         run = RunIngest(ctx, header, tube_id, token_id, segments, state, self.storer)
@@ -615,6 +646,21 @@ def run_summary(ctx: ServiceContext, state: dict[str, Any], live: bool) -> dict[
                 comparison_status=by_scan[s["scan_id"]][1],
             )
     header = state["header"]
+    partial = [
+        {"segment_id": s["segment_id"], "name": s["name"], "reason": s.get("reason", s.get("note"))}
+        for s in segments
+        if s.get("partial")
+    ]
+    stored = sum(1 for s in segments if s.get("stored"))
+    ended = bool(state.get("ended"))
+    warning = None
+    if partial:
+        left = "; ".join(f"segment {p['name']}: {p['reason']}" for p in partial)
+        warning = (
+            f"stored nothing: every segment was left partial ({left})"
+            if ended and stored == 0
+            else f"{len(partial)} segment(s) left partial and not stored ({left})"
+        )
     return {
         "run_id": run_id,
         "tube_id": state["tube_id"],
@@ -625,13 +671,15 @@ def run_summary(ctx: ServiceContext, state: dict[str, Any], live: bool) -> dict[
         "last_stored_sequence": state.get("last_stored_sequence", 0),
         "scan_lines": state.get("scan_lines", 0),
         "points": state.get("points", 0),
-        "ended": bool(state.get("ended")),
+        "ended": ended,
         "connected": live,
         "error": state.get("error"),
         "started_at": state.get("started_at"),
         "updated_at": state.get("updated_at"),
-        "segments_done": sum(1 for s in segments if s.get("stored")),
-        "segments_partial": sum(1 for s in segments if s.get("partial")),
+        "segments_done": stored,
+        "segments_partial": len(partial),
+        "partial_segments": partial,
+        "warning": warning,
         "open_segment_ids": state.get("open_segment_ids", []),
         "comparisons_queued": sum(1 for st in statuses if st in ("queued", "running")),
         "comparisons_done": sum(1 for st in statuses if st == "done"),

@@ -348,8 +348,8 @@ def test_format_argument_overrides_suffix(tmp_path: Path) -> None:
     np.testing.assert_array_equal(read_point_cloud(path, format="ply").points, cloud.points)
     with pytest.raises(PointCloudFormatError, match="suffix"):
         read_point_cloud(path)
-    with pytest.raises(PointCloudFormatError, match="unknown point-cloud format 'xyz'"):
-        read_point_cloud(path, format="xyz")
+    with pytest.raises(PointCloudFormatError, match="unknown point-cloud format 'obj'"):
+        read_point_cloud(path, format="obj")
 
 
 def test_empty_cloud_round_trips(tmp_path: Path) -> None:

@@ -283,7 +283,7 @@ def fit_rectangle(
 
 
 def section_of(circle_residual_m: float, rectangle_residual_m: float) -> str:
-    """"circular" or "rectangular" when that fit's median residual is under half the other's,
+    """ "circular" or "rectangular" when that fit's median residual is under half the other's,
     else "unknown"."""
     if circle_residual_m < 0.5 * rectangle_residual_m:
         return "circular"

@@ -1,4 +1,5 @@
-"""Point-cloud files: PCD, PLY, LAS/LAZ and NPZ (the only place in the core that touches files).
+"""Point-cloud files: PCD, PLY, LAS/LAZ, NPZ, and E57 and XYZ/ASCII input (the only place in
+the core that touches files).
 
 Every reader returns a :class:`~tubewatch.scan.types.PointCloud` with float32 points local to a
 float64 origin chosen so float32 keeps millimetres, and every malformed input raises
@@ -24,7 +25,10 @@ from tubewatch.io._common import (
 from tubewatch.io.info import CloudInfo, describe_cloud, summarise
 from tubewatch.scan.types import PointCloud
 
-FORMATS: tuple[str, ...] = ("pcd", "ply", "las", "laz", "npz")
+FORMATS: tuple[str, ...] = ("pcd", "ply", "las", "laz", "npz", "e57", "xyz", "txt", "asc", "csv")
+"""Every format (and suffix) read; xyz, txt, asc and csv are the same ASCII reader."""
+READ_ONLY: tuple[str, ...] = ("e57", "xyz", "txt", "asc", "csv")
+"""Formats read but not written (write PLY, PCD or LAS for the field's tools instead)."""
 
 __all__ = [
     "DEFAULT_MAX_POINTS",
@@ -50,13 +54,14 @@ def _format_of(path: Path, format: str | None) -> str:
     if suffix not in FORMATS:
         raise PointCloudFormatError(
             f"cannot tell the format of {path.name!r} from its suffix; expected one of "
-            f".{', .'.join(FORMATS)} (or pass format=)"
+            f".{', .'.join(FORMATS)} (or name it: --format on the command line, format= in "
+            "Python)"
         )
     return suffix
 
 
 def _load(path: str | os.PathLike[str], max_points: int, format: str | None) -> LoadedCloud:
-    from tubewatch.io import las, npz, pcd, ply
+    from tubewatch.io import e57, las, npz, pcd, ply, xyz
 
     if max_points < 0:
         raise ValueError(f"max_points must be >= 0, got {max_points}")
@@ -67,6 +72,10 @@ def _load(path: str | os.PathLike[str], max_points: int, format: str | None) -> 
         return ply.read_ply(path, max_points)
     if kind in ("las", "laz"):
         return las.read_las(path, max_points, compressed=kind == "laz")
+    if kind == "e57":
+        return e57.read_e57(path, max_points)
+    if kind in xyz.SUFFIXES:
+        return xyz.read_xyz(path, max_points)
     return npz.read_npz(path, max_points)
 
 
@@ -76,7 +85,8 @@ def read_point_cloud(
     max_points: int = DEFAULT_MAX_POINTS,
     format: str | None = None,
 ) -> PointCloud:
-    """Read a point cloud from a .pcd, .ply, .las, .laz or .npz file.
+    """Read a point cloud from a .pcd, .ply, .las, .laz, .npz, .e57 or XYZ/ASCII file
+    (.xyz, .txt, .asc, .csv).
 
     path: the file; its suffix picks the format unless ``format`` is given.
     max_points: files claiming more points are refused before any allocation.
@@ -106,6 +116,10 @@ def write_point_cloud(
     if not isinstance(cloud, PointCloud):
         raise TypeError(f"cloud must be a PointCloud, got {type(cloud).__name__}")
     kind = _format_of(Path(path), format)
+    if kind in READ_ONLY:
+        raise PointCloudFormatError(
+            f"{kind} is read, not written: write .ply, .pcd, .las or .laz for other tools"
+        )
     if kind == "pcd":
         pcd.write_pcd(path, cloud, pcd_data)
     elif kind == "ply":

@@ -9,6 +9,7 @@ from backend.core.db import get_or_404, page
 from backend.models import Anomaly, Comparison
 from backend.schemas import AnomaliesPublic, AnomalyPublic, ComparisonPublic
 from backend.services.comparisons import artefact_of, comparison_public, stored_path
+from backend.services.exports import ExportFormat, comparison_export
 
 router = APIRouter(prefix="/comparisons", tags=["comparisons"])
 
@@ -52,3 +53,20 @@ def viewer(
     ``worker.comparison.VIEWER_KEYS``.
     """
     return artefact(ctx, session, user, comparison_id, "viewer")
+
+
+@router.get("/{comparison_id}/export.{fmt}", response_class=FileResponse)
+def export(
+    ctx: ContextDep, session: SessionDep, _: OperatorUser, comparison_id: int, fmt: ExportFormat
+) -> FileResponse:
+    """The reference and the aligned comparison in one cloud for CloudCompare, PDAL or laspy:
+    ``las`` / ``laz`` (LAS 1.4, extra bytes) or ``ply`` (scalar fields), with per point
+    ``deviation_m``, ``label`` (0 unchanged, 1 appeared, 2 missing, 3 displaced), ``anomaly``
+    (its index, -1 none) and ``source`` (1 reference, 2 comparison); reference frame, metres."""
+    found = comparison_export(ctx, session, get_or_404(session, Comparison, comparison_id), fmt)
+    return FileResponse(
+        stored_path(ctx, found.path, f"the {fmt} export of comparison {comparison_id}"),
+        media_type=found.media_type,
+        filename=f"comparison-{comparison_id}.{fmt}",
+        headers={"X-Content-SHA256": found.sha256},
+    )

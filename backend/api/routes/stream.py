@@ -18,16 +18,25 @@ import time
 from typing import Any
 
 from fastapi import APIRouter, Request, WebSocket
-from fastapi.responses import JSONResponse
+from fastapi.responses import FileResponse, JSONResponse
+from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
-from backend.api.deps import ContextDep, MoverUser, OperatorUser, RunsDep, SessionDep
+from backend.api.deps import (
+    ContextDep,
+    CurrentUser,
+    MoverUser,
+    OperatorUser,
+    RunsDep,
+    SessionDep,
+)
 from backend.core.context import ServiceContext
 from backend.core.db import get_or_404
 from backend.core.errors import ServiceError
 from backend.core.security import allows, authenticate
 from backend.models import Tube
+from backend.services.exports import run_mcap
 from backend.services.stream import (
     ACK_EVERY_FRAMES,
     BAG_SUFFIXES,
@@ -297,11 +306,29 @@ def list_runs(ctx: ContextDep, runs: RunsDep, _: OperatorUser) -> dict[str, Any]
 
 
 @router.get("/runs/{run_id}")
-def read_run(ctx: ContextDep, runs: RunsDep, _: OperatorUser, run_id: str) -> dict[str, Any]:
+def read_run(ctx: ContextDep, runs: RunsDep, token: CurrentUser, run_id: str) -> dict[str, Any]:
+    """One run: what was stored, which segments were left partial and why (``warning``).
+    Operators read every run; a mover token reads the runs it streamed."""
     try:
         state = read_state(ctx, run_id)
     except ValueError:
         state = None
+    own = state is not None and state.get("token_id") == token.id
+    if not allows(token.role, ("operator",)) and not own:
+        raise ServiceError(403, "a mover token reads only the runs it streamed")
     if state is None:
         raise ServiceError(404, f"run {run_id!r} does not exist")
     return run_summary(ctx, state, run_id in runs.connected)
+
+
+@router.get("/runs/{run_id}/export.mcap", response_class=FileResponse)
+def export_run(ctx: ContextDep, _: OperatorUser, run_id: str) -> FileResponse:
+    """The run as MCAP for Foxglove: ROS 2 ``sensor_msgs/msg/LaserScan`` on /scan,
+    ``nav_msgs/msg/Odometry`` on /odom (chainage as x) and the mount on /tf_static."""
+    made = run_mcap(ctx, run_id)
+    return FileResponse(
+        made.path,
+        media_type="application/octet-stream",
+        filename=f"{run_id}.mcap",
+        background=BackgroundTask(made.path.unlink, missing_ok=True) if made.temporary else None,
+    )
