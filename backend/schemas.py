@@ -475,11 +475,21 @@ class ViewerSessionPublic(BaseModel):
 
 
 class DeviationProfilePublic(BaseModel):
-    """|deviation| per chainage bin of both clouds (empty bins are None).
+    """|deviation| per chainage bin of both clouds (empty bins are None), and what the change
+    decision rested on there.
 
     chainage_m: (B,) bin centres, tube chainage.  comparison_max_mm, comparison_p95_mm,
     reference_max_mm, reference_p95_mm: (B,), the max and the 95th percentile of |deviation| of
-    the points in a bin.  threshold_mm: the comparison's threshold.
+    all the points in a bin (context: noise, edges and shadows included).  threshold_mm: the
+    comparison's threshold.
+
+    The decision's measures (``decision`` False for comparisons stored before they were kept):
+    comparison_changed_max_mm / reference_changed_max_mm: max |deviation| of the points that
+    changed (appeared or moved in / went missing or moved out), None where none did;
+    lod_median_mm, lod_p95_mm: the tolerance the points were held to (max of the threshold and
+    the level of detection), median and 95th percentile; anomaly_points_per_m: changed or
+    anomaly points that belong to an anomaly, per metre; other_changed_per_m: changed points in
+    no anomaly (too small or unconfirmed), per metre.
     """
 
     model_config = ConfigDict(frozen=True)
@@ -493,6 +503,13 @@ class DeviationProfilePublic(BaseModel):
     reference_max_mm: list[float | None]
     reference_p95_mm: list[float | None]
     points: int
+    decision: bool = False
+    comparison_changed_max_mm: list[float | None] = Field(default_factory=list)
+    reference_changed_max_mm: list[float | None] = Field(default_factory=list)
+    lod_median_mm: list[float | None] = Field(default_factory=list)
+    lod_p95_mm: list[float | None] = Field(default_factory=list)
+    anomaly_points_per_m: list[float] = Field(default_factory=list)
+    other_changed_per_m: list[float] = Field(default_factory=list)
 
 
 # --- health -----------------------------------------------------------------------------

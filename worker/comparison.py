@@ -29,6 +29,7 @@ from backend.core.storage import sha256_of
 from backend.models import Anomaly, Artefact, Comparison, Scan, Segment, utcnow
 from backend.services.chainage import file_to_tube_m
 from backend.services.history import track_comparison
+from tubewatch.io.decision import DecisionArtefact
 from tubewatch.io.viewer import ViewerArtefact
 from tubewatch.scan.geometry import ScannerGeometry
 
@@ -191,6 +192,17 @@ def _viewer_artefact(result: Any, chainage_start_m: float) -> ViewerArtefact:
     )
 
 
+def _decision_artefact(result: Any) -> DecisionArtefact:
+    """Per point, changed or not and the tolerance it was held to (the pictures' measures)."""
+    changes = result.changes
+    return DecisionArtefact(
+        reference_changed=changes.reference.changed,
+        comparison_changed=changes.comparison.changed,
+        reference_lod_m=changes.reference.lod_m,
+        comparison_lod_m=changes.comparison.lod_m,
+    )
+
+
 def _scan_tube_summary(result: Any, params: Any) -> dict[str, Any]:
     """The tube as the comparison scan saw it (the core measures the reference's): the same
     analysis on the aligned comparison, so the geometry can be followed run by run."""
@@ -291,6 +303,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
         on_progress(PIPELINE_END, "store")
         artefact = _viewer_artefact(result, segment.chainage_start_m)
         viewer = ctx.storage.write("artefacts", ".npz", artefact.write)
+        decision = ctx.storage.write("artefacts", ".npz", _decision_artefact(result).write)
         tube_json = _finite_or_none(result.tube.to_json_dict())
         tube_file = ctx.storage.write("artefacts", ".json", lambda p: _write_json(p, tube_json))
         scan_tube = _scan_tube_summary(result, params)
@@ -330,6 +343,14 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
             path=viewer.path,
             sha256=viewer.sha256,
             size_bytes=viewer.size_bytes,
+            media_type="application/octet-stream",
+        ),
+        Artefact(
+            comparison_id=comparison_id,
+            name="decision",
+            path=decision.path,
+            sha256=decision.sha256,
+            size_bytes=decision.size_bytes,
             media_type="application/octet-stream",
         ),
         Artefact(

@@ -32,6 +32,7 @@ from backend.services.comparisons import (
     stored_path,
 )
 from backend.services.tubes import segment_public
+from tubewatch.io.decision import DecisionArtefact
 from tubewatch.io.viewer import ViewerArtefact
 
 CSV_COLUMNS = (
@@ -93,6 +94,61 @@ def _listed(a: np.ndarray) -> list[float | None]:
     return [None if not np.isfinite(v) else round(float(v), 3) for v in a]
 
 
+def _bin_index(x: np.ndarray, lo: float, bin_m: float, n_bins: int) -> np.ndarray:
+    return np.clip(((x - lo) / bin_m).astype(np.int64), 0, n_bins - 1)
+
+
+def _masked_max(x: np.ndarray, values: np.ndarray, keep: np.ndarray, lo: float, bin_m: float,
+                n_bins: int) -> np.ndarray:  # fmt: skip
+    """Max of |values| (mm) per bin over the points ``keep`` selects; NaN where none."""
+    ok = keep & np.isfinite(values) & np.isfinite(x)
+    out = np.full(n_bins, -np.inf)
+    np.maximum.at(out, _bin_index(x[ok], lo, bin_m, n_bins), np.abs(values[ok]) * 1000.0)
+    out[~np.isfinite(out)] = np.nan
+    return out
+
+
+def _decision_profile(
+    viewer: ViewerArtefact, decision: DecisionArtefact, lo: float, bin_m: float, n_bins: int
+) -> dict[str, Any]:
+    """The decision's measures per bin (see DeviationProfilePublic)."""
+    cmp_x, ref_x = viewer.comparison_points[:, 0], viewer.reference_points[:, 0]
+    if len(decision.comparison_changed) != len(cmp_x) or len(decision.reference_changed) != len(
+        ref_x
+    ):
+        raise ValueError("the decision artefact does not match the viewer artefact's points")
+    cmp_changed_max = _masked_max(
+        cmp_x, viewer.comparison_deviation_m, decision.comparison_changed, lo, bin_m, n_bins
+    )
+    ref_changed_max = _masked_max(
+        ref_x, viewer.reference_deviation_m, decision.reference_changed, lo, bin_m, n_bins
+    )
+    xs = np.concatenate([cmp_x, ref_x])
+    supported = np.isfinite(
+        np.concatenate([viewer.comparison_deviation_m, viewer.reference_deviation_m])
+    )
+    lod = np.concatenate([decision.comparison_lod_m, decision.reference_lod_m])
+    ok = supported & np.isfinite(lod) & np.isfinite(xs)
+    _, lod_p50 = _binned(xs[ok], lod[ok], lo, bin_m, n_bins, q=0.5)
+    _, lod_p95 = _binned(xs[ok], lod[ok], lo, bin_m, n_bins, q=0.95)
+    changed = np.concatenate([decision.comparison_changed, decision.reference_changed])
+    in_anomaly = np.concatenate([viewer.comparison_labels, viewer.reference_labels]) >= 0
+    finite_x = np.isfinite(xs)
+    idx = _bin_index(xs[finite_x], lo, bin_m, n_bins)
+    per_m = 1.0 / bin_m
+    anomalous = np.bincount(idx[in_anomaly[finite_x]], minlength=n_bins) * per_m
+    other = np.bincount(idx[(changed & ~in_anomaly)[finite_x]], minlength=n_bins) * per_m
+    return {
+        "decision": True,
+        "comparison_changed_max_mm": _listed(cmp_changed_max),
+        "reference_changed_max_mm": _listed(ref_changed_max),
+        "lod_median_mm": _listed(lod_p50),
+        "lod_p95_mm": _listed(lod_p95),
+        "anomaly_points_per_m": [round(float(v), 2) for v in anomalous],
+        "other_changed_per_m": [round(float(v), 2) for v in other],
+    }
+
+
 @lru_cache(maxsize=8)
 def _profile_cached(
     path: str,
@@ -101,8 +157,10 @@ def _profile_cached(
     file_to_tube: float,
     bin_m: float,
     threshold_mm: float,
+    decision_path: str | None,
+    decision_sha256: str | None,
 ) -> DeviationProfilePublic:
-    del sha256  # part of the cache key only: the store is content-addressed
+    del sha256, decision_sha256  # part of the cache key only: the store is content-addressed
     viewer = ViewerArtefact.read(Path(path))
     offset_m = float(viewer.origin[0]) + file_to_tube
     cmp_x, cmp_dev = viewer.comparison_points[:, 0], viewer.comparison_deviation_m
@@ -119,6 +177,11 @@ def _profile_cached(
     cmp_max, cmp_p95 = _binned(cmp_x, cmp_dev, lo, bin_m, n_bins)
     ref_max, ref_p95 = _binned(ref_x, ref_dev, lo, bin_m, n_bins)
     centres = offset_m + lo + (np.arange(n_bins) + 0.5) * bin_m
+    measures: dict[str, Any] = {}
+    if decision_path is not None:
+        measures = _decision_profile(
+            viewer, DecisionArtefact.read(Path(decision_path)), lo, bin_m, n_bins
+        )
     return DeviationProfilePublic(
         comparison_id=comparison_id,
         bin_m=bin_m,
@@ -129,6 +192,7 @@ def _profile_cached(
         reference_max_mm=_listed(ref_max),
         reference_p95_mm=_listed(ref_p95),
         points=int(len(xs)),
+        **measures,
     )
 
 
@@ -140,12 +204,22 @@ def deviation_profile(
     bin_m: float = 0.25,
     *,
     comparison_id: int,
+    decision_npz: Path | None = None,
+    decision_sha256: str | None = None,
 ) -> DeviationProfilePublic:
-    """The deviation profile of a comparison from its viewer NPZ (cached by content hash)."""
+    """The deviation profile of a comparison from its viewer NPZ and, when it has one, its
+    decision NPZ (cached by content hash)."""
     if not bin_m > 0:
         raise ValueError(f"bin_m must be positive, got {bin_m}")
     return _profile_cached(
-        str(viewer_npz), sha256, comparison_id, file_to_tube, bin_m, threshold_m * 1000.0
+        str(viewer_npz),
+        sha256,
+        comparison_id,
+        file_to_tube,
+        bin_m,
+        threshold_m * 1000.0,
+        str(decision_npz) if decision_npz is not None else None,
+        decision_sha256,
     )
 
 
@@ -155,9 +229,23 @@ def comparison_profile(
     """A finished comparison's deviation profile in tube chainage (409 before it is done)."""
     artefact = artefact_of(session, comparison, "viewer")
     path = stored_path(ctx, artefact.path, f"the viewer artefact of comparison {comparison.id}")
+    decision_path, decision_sha = None, None
+    try:
+        decision = artefact_of(session, comparison, "decision")
+        decision_path = stored_path(ctx, decision.path, "the decision artefact")
+        decision_sha = decision.sha256
+    except ServiceError:
+        pass  # stored before the decision was kept: the profile says so (decision False)
     shift = comparison_file_to_tube_m(session, comparison)
     return deviation_profile(
-        path, artefact.sha256, shift, comparison.threshold_m, bin_m, comparison_id=comparison.id
+        path,
+        artefact.sha256,
+        shift,
+        comparison.threshold_m,
+        bin_m,
+        comparison_id=comparison.id,
+        decision_npz=decision_path,
+        decision_sha256=decision_sha,
     )
 
 
@@ -263,22 +351,36 @@ def _plot(
     hline: float | None = None,
     width: float = 480,
     height: float = 150,
+    markers: list[tuple[float, str]] | None = None,
+    hline_label: str = "threshold",
 ) -> Any:
-    """A small line chart (reportlab Drawing); None values break a line."""
+    """A small line chart (reportlab Drawing) with a legend of its series; None values break a
+    line; ``markers`` draw a dashed vertical line with a label at each chainage."""
     from reportlab.graphics.charts.lineplots import LinePlot
     from reportlab.graphics.shapes import Drawing, Line, String
     from reportlab.lib import colors
 
-    drawing = Drawing(width, height + 30)
-    drawing.add(String(0, height + 16, title, fontName="Helvetica-Bold", fontSize=9))
+    legend_h = 12
+    drawing = Drawing(width, height + 30 + legend_h)
+    drawing.add(String(0, height + 16 + legend_h, title, fontName="Helvetica-Bold", fontSize=9))
     plot = LinePlot()
     plot.x, plot.y, plot.width, plot.height = 40, 20, width - 60, height - 20
     data, styles = [], []
-    for _name, ys, colour in series:
+    legend: list[tuple[str, Any]] = []
+    for name, ys, colour in series:
         pts = [(xv, yv) for xv, yv in zip(x, ys, strict=True) if yv is not None and xv == xv]
         if pts:
             data.append(pts)
             styles.append(colour)
+            legend.append((name, colour))
+    if hline is not None:
+        legend.append((hline_label, colors.red))
+    lx = 0.0
+    for name, colour in legend:
+        y = height + 8
+        drawing.add(Line(lx, y + 3, lx + 14, y + 3, strokeColor=colour, strokeWidth=1.5))
+        drawing.add(String(lx + 17, y, name, fontName="Helvetica", fontSize=6.5))
+        lx += 24 + 3.3 * len(name)
     if not data:
         drawing.add(String(40, height / 2, "no data", fontName="Helvetica", fontSize=9))
         return drawing
@@ -292,19 +394,131 @@ def _plot(
     ys_all = [p[1] for d in data for p in d] + ([hline] if hline is not None else [])
     plot.yValueAxis.valueMin = min(0.0, min(ys_all))
     plot.yValueAxis.valueMax = max(ys_all) * 1.1 if max(ys_all) > 0 else 1.0
+    xs_all = [p[0] for d in data for p in d]
+    plot.xValueAxis.valueMin, plot.xValueAxis.valueMax = min(xs_all), max(xs_all)
     drawing.add(plot)
+    span = plot.yValueAxis.valueMax - plot.yValueAxis.valueMin
     if hline is not None:
-        span = plot.yValueAxis.valueMax - plot.yValueAxis.valueMin
         y = plot.y + plot.height * (hline - plot.yValueAxis.valueMin) / span
         drawing.add(
             Line(plot.x, y, plot.x + plot.width, y, strokeColor=colors.red, strokeDashArray=[3, 2])
         )
-        drawing.add(
-            String(plot.x + plot.width + 2, y - 3, "threshold", fontSize=6, fillColor=colors.red)
-        )
+    x0, x1 = plot.xValueAxis.valueMin, plot.xValueAxis.valueMax
+    for at, label in markers or []:
+        if x1 > x0 and x0 <= at <= x1:
+            mx = plot.x + plot.width * (at - x0) / (x1 - x0)
+            drawing.add(
+                Line(
+                    mx,
+                    plot.y,
+                    mx,
+                    plot.y + plot.height,
+                    strokeColor=colors.HexColor("#ff1a1a"),
+                    strokeDashArray=[1, 2],
+                    strokeWidth=0.6,
+                )  # fmt: skip
+            )
+            drawing.add(String(mx + 1, plot.y + plot.height - 6, label, fontSize=6,
+                               fillColor=colors.HexColor("#ff1a1a")))  # fmt: skip
     drawing.add(String(0, 4, y_label, fontName="Helvetica", fontSize=7))
     drawing.add(String(width - 90, 4, "chainage [m]", fontName="Helvetica", fontSize=7))
     return drawing
+
+
+def decision_plots(report: ReportContext) -> list[Any]:
+    """The pictures of the verdict: the deviation of what changed beyond the tolerance (the
+    level of detection, or the threshold where that is larger), and changed points per metre,
+    with the anomalies marked, so the pictures and the anomaly table tell the same story."""
+    from reportlab.lib import colors
+
+    p = report.profile
+    if p is None or not p.chainage_m:
+        return []
+    markers = [(a.chainage_m, f"#{a.index}") for a in report.anomalies]
+    if not p.decision:
+        return [
+            _plot(
+                f"|deviation| of all points per {p.bin_m:g} m (this comparison was stored before "
+                "the decision's measures were kept: run it again to see them)",
+                p.chainage_m,
+                [
+                    ("comparison, max", p.comparison_max_mm, colors.HexColor("#19b34a")),
+                    ("reference, max", p.reference_max_mm, colors.HexColor("#1f4fff")),
+                ],
+                "|deviation| [mm]",
+                hline=p.threshold_mm,
+                markers=markers,
+            )
+        ]
+    return [
+        _plot(
+            f"What the decision rests on: |deviation| of changed points, per {p.bin_m:g} m",
+            p.chainage_m,
+            [
+                ("appeared / moved in", p.comparison_changed_max_mm, colors.HexColor("#19b34a")),
+                ("missing / moved out", p.reference_changed_max_mm, colors.HexColor("#1f4fff")),
+                ("tolerance, 95th pct.", p.lod_p95_mm, colors.HexColor("#888888")),
+                ("tolerance, median", p.lod_median_mm, colors.HexColor("#bbbbbb")),
+            ],
+            "|deviation| [mm]",
+            hline=p.threshold_mm,
+            markers=markers,
+        ),
+        _plot(
+            "Changed points per metre",
+            p.chainage_m,
+            [
+                ("in an anomaly", list(p.anomaly_points_per_m), colors.HexColor("#ff1a1a")),
+                ("changed, in no anomaly", list(p.other_changed_per_m), colors.HexColor("#444444")),
+            ],
+            "points per metre",
+            markers=markers,
+        ),
+    ]
+
+
+def tube_plots(tube: dict[str, Any] | None) -> list[Any]:
+    """The tube's profiles: diameter for a round section, width and height for a box, and the
+    gradient for both."""
+    from reportlab.lib import colors
+
+    tp = tube or {}
+    if not tp.get("chainage_m"):
+        return []
+    chain = [v if v is not None else float("nan") for v in tp["chainage_m"]]
+
+    def mm(key: str) -> list[float | None]:
+        return [None if v is None else 1000 * v for v in tp.get(key) or [None] * len(chain)]
+
+    section = tp.get("section", "circular")
+    out = []
+    if section == "rectangular":
+        out.append(
+            _plot(
+                "tube cross-section (rectangular): width and height",
+                chain,
+                [("width", mm("width_m"), colors.black), ("height", mm("height_m"), colors.grey)],
+                "size [mm]",
+            )
+        )
+    elif section == "circular":
+        out.append(
+            _plot(
+                "tube diameter (circular section)",
+                chain,
+                [("diameter", mm("diameter_m"), colors.black)],
+                "diameter [mm]",
+            )  # fmt: skip
+        )
+    out.append(
+        _plot(
+            "gradient of the centreline",
+            chain,
+            [("gradient", tp.get("gradient_percent", []), colors.black)],
+            "gradient [%]",
+        )
+    )
+    return out
 
 
 def comparison_pdf(report: ReportContext) -> bytes:
@@ -396,36 +610,7 @@ def comparison_pdf(report: ReportContext) -> bytes:
     anomalies = Table(rows, repeatRows=1)
     anomalies.setStyle(grid)
     story += [anomalies, Spacer(1, 5 * mm)]
-    if report.profile is not None and report.profile.chainage_m:
-        p = report.profile
-        story.append(
-            _plot(
-                f"|deviation| along chainage per {p.bin_m:g} m: max of comparison (green) and "
-                "reference (blue), 95th percentile (grey)",
-                p.chainage_m,
-                [
-                    ("comparison max", p.comparison_max_mm, colors.HexColor("#19b34a")),
-                    ("reference max", p.reference_max_mm, colors.HexColor("#1f4fff")),
-                    ("comparison p95", p.comparison_p95_mm, colors.HexColor("#444444")),
-                ],
-                "|deviation| [mm]",
-                hline=p.threshold_mm,
-            )
-        )
-    tp = report.tube_profile or {}
-    if tp.get("chainage_m"):
-        chain = [v if v is not None else float("nan") for v in tp["chainage_m"]]
-        diameter = [None if v is None else 1000 * v for v in tp.get("diameter_m", [])]
-        story.append(
-            _plot("tube diameter", chain, [("diameter", diameter, colors.black)], "diameter [mm]")
-        )
-        story.append(
-            _plot(
-                "gradient",
-                chain,
-                [("gradient", tp.get("gradient_percent", []), colors.black)],
-                "gradient [%]",
-            )
-        )
+    story += decision_plots(report)
+    story += tube_plots(report.tube_profile)
     doc.build(story)
     return out.getvalue()

@@ -127,9 +127,8 @@ def test_file_to_tube_follows_the_segment() -> None:
     assert file_to_tube_m(1000.0, 1015.0, (0.1, 14.9)) == 1000.0, "files segment-local"
 
 
-def test_pdf_report_is_a_pdf(tmp_path: Path) -> None:
-    path = _npz(tmp_path / "viewer.npz", seed=1)
-    segment = SegmentPublic(
+def _segment() -> SegmentPublic:
+    return SegmentPublic(
         id=1,
         tube_id=1,
         name="S01",
@@ -138,7 +137,10 @@ def test_pdf_report_is_a_pdf(tmp_path: Path) -> None:
         reference_scan_id=1,
         created_at=NOW,
     )
-    comparison = ComparisonPublic(
+
+
+def _comparison() -> ComparisonPublic:
+    return ComparisonPublic(
         id=7,
         segment_id=1,
         reference_scan_id=1,
@@ -157,10 +159,14 @@ def test_pdf_report_is_a_pdf(tmp_path: Path) -> None:
         started_at=NOW,
         finished_at=NOW,
     )
+
+
+def test_pdf_report_is_a_pdf(tmp_path: Path) -> None:
+    path = _npz(tmp_path / "viewer.npz", seed=1)
     report = ReportContext(
         tube_name="T1 <east>",
-        segment=segment,
-        comparison=comparison,
+        segment=_segment(),
+        comparison=_comparison(),
         anomalies=[_anomaly(0), _anomaly(1, kind="missing")],
         profile=deviation_profile(path, "sha-b", 0.0, 0.02, comparison_id=7),
         tube_profile={
@@ -173,3 +179,61 @@ def test_pdf_report_is_a_pdf(tmp_path: Path) -> None:
     assert pdf.startswith(b"%PDF-") and pdf.rstrip().endswith(b"%%EOF")
     assert len(pdf) > 3000
     assert b"TubeWatch comparison 7" in pdf  # the document title, in the info dictionary
+
+
+def test_the_profile_shows_what_the_decision_rests_on(tmp_path: Path) -> None:
+    """Noise of 30 mm everywhere (above a 20 mm threshold, but inside a 40 mm level of
+    detection) and one object that changed at x = 2 m: the decision's measures show only the
+    object, where the all-points maximum shows 30 mm along the whole segment."""
+    from backend.services.reports import decision_plots
+    from tubewatch.io.decision import DecisionArtefact
+
+    rng = np.random.default_rng(5)
+    n = 40_000
+    pts = (rng.random((n, 3)) * [10, 2, 3]).astype(np.float32)
+    dev = np.full(n, 0.03, dtype=np.float32) * rng.choice([-1, 1], n).astype(np.float32)
+    obj = (pts[:, 0] > 1.9) & (pts[:, 0] < 2.1) & (pts[:, 1] < 0.5)
+    dev[obj] = 0.07
+    labels = np.where(obj, 0, -1).astype(np.int32)
+    viewer = tmp_path / "viewer.npz"
+    ViewerArtefact(
+        reference_points=pts, comparison_points=pts, reference_deviation_m=dev,
+        comparison_deviation_m=dev, reference_labels=np.full(n, -1, np.int32),
+        comparison_labels=labels, origin=np.zeros(3), T_reference_comparison=np.eye(4),
+        chainage_start_m=0.0,
+    ).write(viewer)  # fmt: skip
+    stray = np.zeros(n, dtype=bool)
+    stray[np.flatnonzero(pts[:, 0] > 8.0)[:5]] = True  # a few changed points in no anomaly
+    decision = tmp_path / "decision.npz"
+    DecisionArtefact(
+        reference_changed=np.zeros(n, bool), comparison_changed=obj | stray,
+        reference_lod_m=np.full(n, 0.04, np.float32), comparison_lod_m=np.full(n, 0.04, np.float32),
+    ).write(decision)  # fmt: skip
+    p = deviation_profile(
+        viewer, "sha-v", 0.0, 0.02, 0.5, comparison_id=9, decision_npz=decision,
+        decision_sha256="sha-d",
+    )  # fmt: skip
+    chain = np.asarray(p.chainage_m)
+    assert p.decision
+    assert min(v for v in p.comparison_max_mm if v is not None) > 29.0  # the misleading view
+    changed = np.array([np.nan if v is None else v for v in p.comparison_changed_max_mm])
+    at_object = np.abs(chain - 2.0) < 0.3
+    assert np.nanmax(changed[at_object]) == 70.0
+    assert np.all(np.isnan(changed[~at_object & (chain < 8.0)]))
+    assert all(abs(v - 40.0) < 1e-3 for v in p.lod_median_mm if v is not None)
+    per_m = np.asarray(p.anomaly_points_per_m)
+    assert per_m[at_object].sum() == obj.sum() / 0.5 and per_m[~at_object].sum() == 0
+    assert np.asarray(p.other_changed_per_m).sum() == 5 / 0.5
+    assert all(v is None for v in p.reference_changed_max_mm)
+
+    report = ReportContext(
+        tube_name="T1", segment=_segment(), comparison=_comparison(),
+        anomalies=[_anomaly(0, chainage_m=2.0)],
+        profile=p,
+    )  # fmt: skip
+    plots = decision_plots(report)
+    texts = [[getattr(c, "text", "") for c in d.contents if hasattr(c, "text")] for d in plots]
+    assert texts[0][0].startswith("What the decision rests on")
+    assert {"appeared / moved in", "tolerance, median", "threshold", "#0"} <= set(texts[0])
+    assert {"in an anomaly", "changed, in no anomaly", "points per metre"} <= set(texts[1])
+    assert comparison_pdf(report).startswith(b"%PDF-")
