@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Final, Literal
 
@@ -102,7 +102,8 @@ class RunExport:
 
 
 def run_mcap(ctx: ServiceContext, run_id: str) -> RunExport:
-    """A run's scan lines and odometry as one MCAP file (ROS 2 humble messages, CDR).
+    """A run's scan lines and odometry as one MCAP file (ROS 2 humble messages, CDR); a run
+    whose clock starts below zero is shifted so its first stamp is zero.
 
     /scan sensor_msgs/msg/LaserScan, /odom nav_msgs/msg/Odometry (chainage as x), and the
     mount on /tf_static. 404 for an unknown run, 409 for one without odometry yet.
@@ -138,6 +139,11 @@ def run_mcap(ctx: ServiceContext, run_id: str) -> RunExport:
             attitude.append(frame.attitude_wxyz)
     if not times:
         raise ServiceError(409, f"run {run_id!r} has no odometry yet: nothing to export")
+    # ROS stamps cannot be negative; a run whose clock starts below zero is shifted to zero.
+    shift = max(0.0, -min(times), -min((line.timestamp_s for line in lines), default=0.0))
+    if shift:
+        lines = [replace(line, timestamp_s=line.timestamp_s + shift) for line in lines]
+        times = [t + shift for t in times]
     odometry = Odometry(
         np.asarray(times, dtype=np.float64),
         np.asarray(chainage, dtype=np.float64),

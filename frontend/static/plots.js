@@ -1,5 +1,6 @@
-// Inline-SVG line plots for the dashboard: no libraries, no CDN. The page only draws what the
-// API returned; null values break a line (a bin or step without data).
+// Inline-SVG plots for the dashboard: no libraries, no CDN. The page only draws what the API
+// returned; null values break a line (a bin or step without data). Every plot carries its axis
+// labels (with units) and a legend of what it draws.
 "use strict";
 
 const TubePlots = (() => {
@@ -28,19 +29,45 @@ const TubePlots = (() => {
     return v.toFixed(Math.min(digits, 4));
   }
 
-  // spec: {xs, series: [{ys, cls}], hlines: [{y, cls, label}], markers: [{x, label}],
-  //        xLabel, yLabel, yMin, width}
+  // A legend row at the top of the plot: [{label, cls, kind: line|band|bar|dash|marker|dot}].
+  function legend(svg, items, x0, y) {
+    let x = x0;
+    for (const item of items) {
+      const g = el("g", { class: "legend-item", "data-label": item.label });
+      if (item.kind === "band" || item.kind === "bar") {
+        g.appendChild(el("rect", { class: item.cls, x, y: y - 7, width: 16, height: 8 }));
+      } else if (item.kind === "dot") {
+        g.appendChild(el("circle", { class: item.cls, cx: x + 8, cy: y - 3, r: 3 }));
+      } else {
+        g.appendChild(el("line", { class: item.cls, x1: x, x2: x + 16, y1: y - 3, y2: y - 3 }));
+      }
+      g.appendChild(el("text", { x: x + 20, y: y + 1 }, item.label));
+      svg.appendChild(g);
+      x += 30 + 6.2 * item.label.length;
+    }
+  }
+
+  // spec: {xs, series: [{ys, cls, label, dots}], bands: [{lo, hi, cls, label}],
+  //        bars: [{ys, cls, label}] (stacked), hlines: [{y, cls, label}], markers: [{x, label}],
+  //        xLabel, yLabel, yMin, width, xFormat, markerLabel}
   function linePlot(container, spec) {
-    const W = spec.width || 760, H = 230, L = 56, R = 14, T = 12, B = 40;
+    const W = spec.width || 760, H = 250, L = 56, R = 14, T = 30, B = 40;
     container.replaceChildren();
     const svg = el("svg", { viewBox: `0 0 ${W} ${H}`, role: "img", "aria-label": spec.yLabel || "plot" });
     const xs = spec.xs || [];
     const ys = [];
+    const bars = spec.bars || [];
+    const bands = spec.bands || [];
     for (const s of spec.series) s.ys.forEach((y, i) => { if (y !== null && xs[i] !== null) ys.push(y); });
+    for (const b of bands) b.hi.forEach((y, i) => { if (y !== null && xs[i] !== null) ys.push(y); });
+    if (bars.length) {
+      xs.forEach((_, i) => ys.push(bars.reduce((sum, b) => sum + (b.ys[i] || 0), 0)));
+      ys.push(0);
+    }
     for (const h of spec.hlines || []) ys.push(h.y);
     const finiteXs = xs.filter((x) => x !== null);
     if (!finiteXs.length || !ys.length) {
-      svg.appendChild(el("text", { x: W / 2, y: H / 2, "text-anchor": "middle" }, "no data"));
+      svg.appendChild(el("text", { x: W / 2, y: H / 2, "text-anchor": "middle" }, spec.empty || "no data"));
       container.appendChild(svg);
       return svg;
     }
@@ -54,13 +81,14 @@ const TubePlots = (() => {
     const py = (y) => T + (1 - (y - y0) / (y1 - y0)) * (H - T - B);
 
     const xt = ticks(x0, x1, W > 600 ? 10 : 6), yt = ticks(y0, y1, 5);
+    const xf = spec.xFormat || ((v) => fmt(v, xt.step));
     for (const v of yt.values) {
       svg.appendChild(el("line", { class: "grid", x1: L, x2: W - R, y1: py(v), y2: py(v) }));
       svg.appendChild(el("text", { x: L - 6, y: py(v) + 4, "text-anchor": "end" }, fmt(v, yt.step)));
     }
     for (const v of xt.values) {
       svg.appendChild(el("line", { class: "axis", x1: px(v), x2: px(v), y1: H - B, y2: H - B + 4 }));
-      svg.appendChild(el("text", { x: px(v), y: H - B + 16, "text-anchor": "middle" }, fmt(v, xt.step)));
+      svg.appendChild(el("text", { x: px(v), y: H - B + 16, "text-anchor": "middle" }, xf(v)));
     }
     svg.appendChild(el("line", { class: "axis", x1: L, x2: W - R, y1: H - B, y2: H - B }));
     svg.appendChild(el("line", { class: "axis", x1: L, x2: L, y1: T, y2: H - B }));
@@ -69,27 +97,102 @@ const TubePlots = (() => {
       svg.appendChild(el("text", { x: 12, y: (T + H - B) / 2, "text-anchor": "middle",
         transform: `rotate(-90 12 ${(T + H - B) / 2})` }, spec.yLabel));
     }
+    for (const b of bands) {  // a filled band between lo and hi, broken where either is null
+      let run = [];
+      const flush = () => {
+        if (run.length > 1) {
+          const top = run.map((i) => `${px(xs[i]).toFixed(1)},${py(b.hi[i]).toFixed(1)}`);
+          const bottom = run.slice().reverse().map((i) => `${px(xs[i]).toFixed(1)},${py(b.lo[i]).toFixed(1)}`);
+          svg.appendChild(el("polygon", { class: b.cls, points: top.concat(bottom).join(" ") }));
+        }
+        run = [];
+      };
+      xs.forEach((x, i) => { if (x === null || b.lo[i] === null || b.hi[i] === null) flush(); else run.push(i); });
+      flush();
+    }
+    if (bars.length) {
+      const step = finiteXs.length > 1 ? (x1 - x0) / (finiteXs.length - 1) : 1;
+      const w = Math.max(1, (px(x0 + step) - px(x0)) * 0.9);
+      xs.forEach((x, i) => {
+        if (x === null) return;
+        let base = 0;
+        for (const b of bars) {
+          const v = b.ys[i] || 0;
+          if (v > 0) {
+            svg.appendChild(el("rect", { class: b.cls, x: px(x) - w / 2, y: py(base + v), width: w,
+              height: Math.max(0.5, py(base) - py(base + v)) }));
+          }
+          base += v;
+        }
+      });
+    }
     for (const s of spec.series) {
       let d = "", pen = false;
       s.ys.forEach((y, i) => {
         if (y === null || xs[i] === null) { pen = false; return; }
         d += `${pen ? "L" : "M"}${px(xs[i]).toFixed(1)},${py(y).toFixed(1)}`;
         pen = true;
+        if (s.dots) svg.appendChild(el("circle", { class: `${s.cls} dot`, cx: px(xs[i]), cy: py(y), r: 3 }));
       });
       svg.appendChild(el("path", { class: s.cls, d }));
     }
     for (const h of spec.hlines || []) {
       svg.appendChild(el("line", { class: h.cls, x1: L, x2: W - R, y1: py(h.y), y2: py(h.y) }));
-      if (h.label) svg.appendChild(el("text", { x: W - R - 4, y: py(h.y) - 4, "text-anchor": "end", class: "anom" }, h.label));
     }
     for (const m of spec.markers || []) {
       if (m.x < x0 || m.x > x1) continue;
       svg.appendChild(el("line", { class: "anom", x1: px(m.x), x2: px(m.x), y1: T, y2: H - B }));
       svg.appendChild(el("text", { class: "anom marker", x: px(m.x) + 3, y: T + 10 }, m.label));
     }
+    const items = [];
+    for (const s of spec.series) if (s.label) items.push({ label: s.label, cls: s.cls, kind: s.dots ? "dot" : "line" });
+    for (const b of bands) if (b.label) items.push({ label: b.label, cls: b.cls, kind: "band" });
+    for (const b of bars) if (b.label) items.push({ label: b.label, cls: b.cls, kind: "bar" });
+    for (const h of spec.hlines || []) if (h.label) items.push({ label: h.label, cls: h.cls, kind: "dash" });
+    if ((spec.markers || []).length) items.push({ label: spec.markerLabel || "anomaly", cls: "anom", kind: "line" });
+    legend(svg, items, L, 14);
     container.appendChild(svg);
     return svg;
   }
 
-  return { linePlot };
+  // The tube along chainage, one box per segment, coloured by its state; a click calls onPick.
+  // segments: [{id, name, start, end, state, trend, label}], states as the CSS classes chip.*
+  function chainageStrip(container, spec) {
+    const W = 1000, H = 120, L = 20, R = 20, T = 16, BAR = 44;
+    container.replaceChildren();
+    const svg = el("svg", { viewBox: `0 0 ${W} ${H}`, role: "img", "aria-label": "segments along chainage" });
+    const segs = spec.segments;
+    if (!segs.length) {
+      svg.appendChild(el("text", { x: W / 2, y: H / 2, "text-anchor": "middle" }, "This tube has no segments yet."));
+      container.appendChild(svg);
+      return svg;
+    }
+    const x0 = Math.min(...segs.map((s) => s.start)), x1 = Math.max(...segs.map((s) => s.end));
+    const px = (x) => L + ((x - x0) / Math.max(x1 - x0, 1e-9)) * (W - L - R);
+    for (const s of segs) {
+      const g = el("g", { class: `segment ${s.state}`, "data-segment-id": s.id, tabindex: 0, role: "button",
+        "aria-label": `${s.name}: ${s.label}` });
+      const x = px(s.start), w = Math.max(2, px(s.end) - px(s.start) - 2);
+      g.appendChild(el("rect", { class: `chip ${s.state}`, x: x + 1, y: T, width: w, height: BAR, rx: 3 }));
+      g.appendChild(el("text", { x: x + w / 2, y: T + 18, "text-anchor": "middle", class: "seg-name" }, s.name));
+      const arrow = { rising: "\u2191", falling: "\u2193", steady: "\u2192", none: "" }[s.trend] || "";
+      g.appendChild(el("text", { x: x + w / 2, y: T + 34, "text-anchor": "middle" }, `${s.short} ${arrow}`.trim()));
+      g.appendChild(el("title", {}, `${s.name}: ${s.label}`));
+      g.addEventListener("click", () => spec.onPick(s.id));
+      g.addEventListener("keydown", (e) => { if (e.key === "Enter") spec.onPick(s.id); });
+      svg.appendChild(g);
+    }
+    const xt = ticks(x0, x1, 8);
+    const y = T + BAR + 8;
+    svg.appendChild(el("line", { class: "axis", x1: L, x2: W - R, y1: y, y2: y }));
+    for (const v of xt.values) {
+      svg.appendChild(el("line", { class: "axis", x1: px(v), x2: px(v), y1: y, y2: y + 4 }));
+      svg.appendChild(el("text", { x: px(v), y: y + 16, "text-anchor": "middle" }, fmt(v, xt.step)));
+    }
+    svg.appendChild(el("text", { x: (L + W - R) / 2, y: H - 4, "text-anchor": "middle" }, "chainage [m]"));
+    container.appendChild(svg);
+    return svg;
+  }
+
+  return { linePlot, chainageStrip };
 })();

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import time
 import uuid
 from collections.abc import Iterator
@@ -429,3 +430,74 @@ def test_a_server_killed_mid_run_resumes_from_its_journal(
     for name in ("S1", "S2"):
         assert killed[seg_kill[name]]["sha256"] == uncut[seg_whole[name]]["sha256"]
     assert stack.count(Scan, Scan.mover_run_id == run_id) == 2
+
+
+def test_a_run_says_which_segments_it_left_partial_and_why_and_exports_as_mcap(
+    served: tuple[Stack, Served, dict[str, str]],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The simulator's default run covers a segment as long as its scene; a segment longer
+    than the run is left partial, and the run, the mover client and the listing say why."""
+    from mcap.reader import make_reader
+
+    from apps.mover import main_mover
+    from tubewatch.io.rosbag import read_rosbag
+
+    stack, server, tokens = served
+    mover, operator, admin = tokens["mover"], tokens["operator"], tokens["admin"]
+    with httpx.Client(base_url=server.base, timeout=60) as http:
+        tubes = {}
+        for name, end in (("fits", 3.0), ("longer", 5.0)):
+            tube = http.post("/api/v1/tubes", headers=auth(admin), json={"name": uuid.uuid4().hex})
+            http.post(
+                f"/api/v1/tubes/{tube.json()['id']}/segments",
+                headers=auth(admin),
+                json={"name": f"S-{name}", "chainage_start_m": 0.0, "chainage_end_m": end},
+            ).raise_for_status()
+            tubes[name] = str(tube.json()["id"])
+        argv = ["--server", server.base, "--token", mover, "--simulate", "--length", "3"]
+        argv += ["--mover-speed", "1.5", "--json"]
+        assert main_mover([*argv, "--tube", tubes["fits"]]) == 0
+        stored = json.loads(capsys.readouterr().out)
+        assert stored["server"]["segments_done"] == 1 and stored["server"]["warning"] is None
+
+        assert main_mover([*argv, "--tube", tubes["longer"]]) == 4  # stored nothing
+        said = capsys.readouterr()
+        report = json.loads(said.out)["server"]
+        assert report["segments_done"] == 0 and report["segments_partial"] == 1
+        (partial,) = report["partial_segments"]
+        assert partial["name"] == "S-longer"
+        assert re.search(r"the run ended at 3\.[78]\d\d m before 5\.500 m", partial["reason"])
+        assert report["warning"].startswith("stored nothing: every segment was left partial")
+        assert "left partial, not stored: the run ended at 3." in said.err  # human lines too
+        listing = http.get("/api/v1/runs", headers=auth(operator)).json()["data"]
+        listed = next(r for r in listing if r["run_id"] == report["run_id"])
+        assert listed["warning"] == report["warning"]
+
+        # A mover reads its own runs, not another mover's.
+        other = stack.token("mover", "another mover")
+        own = http.get(f"/api/v1/runs/{report['run_id']}", headers=auth(mover))
+        assert own.status_code == 200
+        theirs = http.get(f"/api/v1/runs/{report['run_id']}", headers=auth(other))
+        assert theirs.status_code == 403
+
+        # The run as MCAP: ROS 2 LaserScan and Odometry, as Foxglove reads them.
+        r = http.get(f"/api/v1/runs/{stored['run_id']}/export.mcap", headers=auth(operator))
+        assert r.status_code == 200, r.text
+        path = tmp_path / "run.mcap"
+        path.write_bytes(r.content)
+        with path.open("rb") as f:
+            summary = make_reader(f).get_summary()
+        assert summary is not None
+        schemas = {s.name: s.encoding for s in summary.schemas.values()}
+        assert schemas["sensor_msgs/msg/LaserScan"] == "ros2msg"
+        assert schemas["nav_msgs/msg/Odometry"] == "ros2msg"
+        channels = {c.topic: c.message_encoding for c in summary.channels.values()}
+        assert channels["/scan"] == "cdr" and channels["/odom"] == "cdr"
+        run = read_rosbag(path)
+        state = http.get(f"/api/v1/runs/{stored['run_id']}", headers=auth(operator)).json()
+        assert len(run.lines) == state["scan_lines"]
+        assert run.odometry.chainage_m[0] < -0.5 and run.odometry.chainage_m[-1] > 3.5
+        missing = http.get("/api/v1/runs/no-such-run/export.mcap", headers=auth(operator))
+        assert missing.status_code == 404

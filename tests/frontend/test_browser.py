@@ -180,12 +180,23 @@ def test_dashboard_review_persists_and_reports_download(
     expect(row).to_contain_text(first["kind"])
     expect(row.locator(".review-status")).to_have_text("new")
     expect(page.locator("#registration")).to_contain_text("alignment error")
-    for plot in (
-        "#deviation-plot path.s-cmp",
-        "#diameter-plot path.s-line",
-        "#gradient-plot path.s-line",
-    ):
+    for plot in ("#diameter-plot path.s-line", "#gradient-plot path.s-line"):
         assert len(page.locator(plot).get_attribute("d") or "") > 50, plot
+    # The decision's picture: the tolerance band, the changed points' deviation, changed
+    # points per metre (those in anomalies among them), each plot with its legend.
+    # (the profile of 3.7 million points takes seconds the first time: wait for it)
+    expect(page.locator("#deviation-plot polygon.band").first).to_be_attached(timeout=60_000)
+    assert len(page.locator("#deviation-plot path.s-cmp").get_attribute("d") or "") > 5
+    assert page.locator("#changed-plot rect.bar-anom").count() >= 1
+    for plot, label in (
+        ("#deviation-plot", "changed: appeared / moved in"),
+        ("#changed-plot", "changed points in an anomaly"),
+        ("#diameter-plot", "width [mm]"),
+        ("#gradient-plot", "centreline gradient [%]"),
+    ):
+        assert label in (page.locator(f"{plot} .legend-item").all_text_contents()), plot
+    expect(page.locator("#section-title")).to_contain_text("rectangular")
+    expect(page.locator("#tube-summary")).not_to_contain_text("ovality")
     markers = page.locator("#deviation-plot text.marker")
     expect(markers).to_have_count(len(served.anomalies))
 

@@ -3,6 +3,7 @@ PostgreSQL + Redis: results, progress, failures with reasons, idempotency and re
 
 from __future__ import annotations
 
+import io
 import time
 from datetime import timedelta
 from pathlib import Path
@@ -404,3 +405,63 @@ def test_consumed_messages_are_pruned_from_the_local_broker(
             )
     finally:
         ctx.close()
+
+
+# --- what the field's tools and the pictures get ---------------------------------------
+
+CODES = {"appeared": 1, "missing": 2, "displaced": 3, "intrusion": 1}
+
+
+def test_the_las_export_carries_deviation_and_labels_of_the_stored_result(
+    client: TestClient, tokens: dict[str, str], changed_job: tuple[dict, dict]
+) -> None:
+    import laspy
+
+    _, job = changed_job
+    op = auth(tokens["operator"])
+    r = client.get(f"/api/v1/comparisons/{job['id']}/export.las", headers=op)
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/vnd.las"
+    las = laspy.read(io.BytesIO(r.content))
+    assert str(las.header.version) == "1.4" and las.point_format.id == 6
+    anomalies = client.get(f"/api/v1/comparisons/{job['id']}/anomalies", headers=op).json()
+    assert anomalies["count"] >= 1
+    anomaly, label, source = np.asarray(las.anomaly), np.asarray(las.label), np.asarray(las.source)
+    deviation = np.asarray(las.deviation_m)
+    assert (np.asarray(las.point_source_id) == source).all()
+    for a in anomalies["data"]:
+        mine = anomaly == a["index"]
+        assert (label[mine] == CODES[a["kind"]]).all()
+        assert int((mine & (source == 2)).sum()) == a["n_points_comparison"]
+        assert int((mine & (source == 1)).sum()) == a["n_points_reference"]
+        if a["kind"] in ("appeared", "missing"):
+            assert np.nanmax(np.abs(deviation[mine])) == pytest.approx(
+                a["max_deviation_m"], abs=1e-4
+            )
+    assert (label[anomaly < 0] == 0).all()
+    # Made once: the second answer is the same stored file.
+    again = client.get(f"/api/v1/comparisons/{job['id']}/export.las", headers=op)
+    assert again.headers["x-content-sha256"] == r.headers["x-content-sha256"]
+    ply = client.get(f"/api/v1/comparisons/{job['id']}/export.ply", headers=op)
+    assert ply.status_code == 200 and ply.content.startswith(b"ply\nformat binary_little_endian")
+    assert b"property float deviation_m" in ply.content[:800]
+    bad = client.get(f"/api/v1/comparisons/{job['id']}/export.obj", headers=op)
+    assert bad.status_code == 422
+    assert client.get(f"/api/v1/comparisons/{job['id']}/export.las").status_code == 401
+
+
+def test_a_finished_comparison_keeps_the_decision_the_scan_tube_and_its_tracks(
+    client: TestClient, tokens: dict[str, str], changed_job: tuple[dict, dict]
+) -> None:
+    _, job = changed_job
+    op = auth(tokens["operator"])
+    p = client.get(f"/api/v1/comparisons/{job['id']}/deviation-profile", headers=op).json()
+    assert p["decision"] is True
+    assert len(p["lod_median_mm"]) == len(p["chainage_m"]) == len(p["anomaly_points_per_m"])
+    # Every tolerance is at least the threshold; changed points lie where anomalies are.
+    assert min(v for v in p["lod_median_mm"] if v is not None) >= p["threshold_mm"] - 1e-6
+    assert sum(p["anomaly_points_per_m"]) > 0
+    assert job["scan_tube"]["section"] == "circular"
+    assert job["scan_tube"]["diameter_m"]["mean"] == pytest.approx(2.4, abs=0.03)
+    rows = client.get(f"/api/v1/comparisons/{job['id']}/anomalies", headers=op).json()["data"]
+    assert rows and all(a["track_state"] == "new" and a["track_id"] for a in rows)
