@@ -21,6 +21,8 @@ const state = {
 const VIEWS = ["overview", "segment-view", "detail-empty", "detail-body"];
 const day = (iso) => (iso ? iso.slice(0, 10) : "-");
 const when = (iso) => (iso ? iso.slice(0, 16).replace("T", " ") : "-");
+// Days since 1970 on a time axis: the date, and the time of day where ticks are closer than a day.
+const dayTick = (v, step) => new Date(v * 86400000).toISOString().slice(5, step < 1 ? 16 : 10).replace("T", " ");
 
 class ApiError extends Error {
   constructor(status, detail) { super(detail); this.status = status; }
@@ -198,8 +200,7 @@ async function showSegment(id, trackId) {
     if (t.status === "open" && t.latest_state) status.appendChild(make("span", { class: `badge track-state ${t.latest_state}` }, t.latest_state));
     tr.append(first, make("td", {}, t.kind), make("td", { class: "num" }, t.chainage_m.toFixed(3)), status,
       make("td", { class: "num" }, String(t.occurrences)), make("td", {}, day(t.first_seen_at)),
-      make("td", {}, day(t.last_seen_at)), make("td", { class: "num" }, (1000 * t.max_deviation_m).toFixed(1)),
-      make("td", { class: "spark" }));
+      make("td", {}, day(t.last_seen_at)), make("td", { class: "num" }, (1000 * t.max_deviation_m).toFixed(1)));
     return tr;
   }));
   $("tracks-empty").hidden = tracks.data.length > 0;
@@ -227,8 +228,7 @@ async function showTrack(id) {
       { ys: t.timeline.map((e) => (e.anomaly ? 1000 * e.anomaly.max_deviation_m : null)), cls: "s-cmp", label: "max |deviation| [mm]", dots: true },
       { ys: t.timeline.map((e) => (e.anomaly ? 100 * Math.max(...e.anomaly.bbox_max.map((v, i) => v - e.anomaly.bbox_min[i])) : null)), cls: "s-ref", label: "size, largest extent [cm]", dots: true },
     ],
-    xFormat: (v) => new Date(v * 86400000).toISOString().slice(5, 10),
-    xLabel: "run date (month-day)", yLabel: "mm / cm", yMin: 0, width: 760,
+    xFormat: dayTick, xLabel: "run date (UTC)", yLabel: "mm / cm", yMin: 0, width: 760,
   });
   $("track-timeline").replaceChildren(...t.timeline.map((e) => {
     const li = make("li", { class: `event ${e.state}`, "data-state": e.state });
@@ -258,9 +258,9 @@ function showGeometry(points) {
     series.push({ ys: points.map((p) => (p.height_m === null ? null : 1000 * p.height_m)), cls: "s-line2", label: "height [mm]", dots: true });
   }
   TubePlots.linePlot($("geometry-plot"), {
-    xs, series, xFormat: (v) => new Date(v * 86400000).toISOString().slice(5, 10),
-    xLabel: "run date (month-day)", yLabel: circular ? "diameter [mm]" : "size [mm]",
-    empty: "no finished comparison yet",
+    xs, series, xFormat: dayTick,
+    xLabel: "run date (UTC)", yLabel: circular ? "diameter [mm]" : "size [mm]",
+    empty: points.length ? "no diameter, width or height measured yet" : "no finished comparison yet",
   });
   const last = points[points.length - 1];
   const parts = [];

@@ -29,8 +29,26 @@ const TubePlots = (() => {
     return v.toFixed(Math.min(digits, 4));
   }
 
-  // A legend row at the top of the plot: [{label, cls, kind: line|band|bar|dash|marker|dot}].
-  function legend(svg, items, x0, y) {
+  const itemWidth = (item) => 30 + 6.2 * item.label.length;
+
+  // Rows of legend items that fit between x0 and x1.
+  function legendRows(items, x0, x1) {
+    const rows = [[]];
+    let x = x0;
+    for (const item of items) {
+      if (x + itemWidth(item) > x1 && rows[rows.length - 1].length) { rows.push([]); x = x0; }
+      rows[rows.length - 1].push(item);
+      x += itemWidth(item);
+    }
+    return rows;
+  }
+
+  // The legend at the top of the plot: [{label, cls, kind: line|band|bar|dash|dot}].
+  function legend(svg, rows, x0, y0) {
+    rows.forEach((row, r) => legendRow(svg, row, x0, y0 + 13 * r));
+  }
+
+  function legendRow(svg, items, x0, y) {
     let x = x0;
     for (const item of items) {
       const g = el("g", { class: "legend-item", "data-label": item.label });
@@ -43,7 +61,7 @@ const TubePlots = (() => {
       }
       g.appendChild(el("text", { x: x + 20, y: y + 1 }, item.label));
       svg.appendChild(g);
-      x += 30 + 6.2 * item.label.length;
+      x += itemWidth(item);
     }
   }
 
@@ -51,7 +69,15 @@ const TubePlots = (() => {
   //        bars: [{ys, cls, label}] (stacked), hlines: [{y, cls, label}], markers: [{x, label}],
   //        xLabel, yLabel, yMin, width, xFormat, markerLabel}
   function linePlot(container, spec) {
-    const W = spec.width || 760, H = 250, L = 56, R = 14, T = 30, B = 40;
+    const W = spec.width || 760, L = 56, R = 14, B = 40;
+    const items = [];
+    for (const s of spec.series) if (s.label) items.push({ label: s.label, cls: s.cls, kind: s.dots ? "dot" : "line" });
+    for (const b of spec.bands || []) if (b.label) items.push({ label: b.label, cls: b.cls, kind: "band" });
+    for (const b of spec.bars || []) if (b.label) items.push({ label: b.label, cls: b.cls, kind: "bar" });
+    for (const h of spec.hlines || []) if (h.label) items.push({ label: h.label, cls: h.cls, kind: "dash" });
+    if ((spec.markers || []).length) items.push({ label: spec.markerLabel || "anomaly", cls: "anom", kind: "line" });
+    const rows = legendRows(items, L, W - R);
+    const T = 18 + 13 * rows.length, H = 220 + T;
     container.replaceChildren();
     const svg = el("svg", { viewBox: `0 0 ${W} ${H}`, role: "img", "aria-label": spec.yLabel || "plot" });
     const xs = spec.xs || [];
@@ -81,7 +107,7 @@ const TubePlots = (() => {
     const py = (y) => T + (1 - (y - y0) / (y1 - y0)) * (H - T - B);
 
     const xt = ticks(x0, x1, W > 600 ? 10 : 6), yt = ticks(y0, y1, 5);
-    const xf = spec.xFormat || ((v) => fmt(v, xt.step));
+    const xf = spec.xFormat ? (v) => spec.xFormat(v, xt.step) : (v) => fmt(v, xt.step);
     for (const v of yt.values) {
       svg.appendChild(el("line", { class: "grid", x1: L, x2: W - R, y1: py(v), y2: py(v) }));
       svg.appendChild(el("text", { x: L - 6, y: py(v) + 4, "text-anchor": "end" }, fmt(v, yt.step)));
@@ -144,13 +170,7 @@ const TubePlots = (() => {
       svg.appendChild(el("line", { class: "anom", x1: px(m.x), x2: px(m.x), y1: T, y2: H - B }));
       svg.appendChild(el("text", { class: "anom marker", x: px(m.x) + 3, y: T + 10 }, m.label));
     }
-    const items = [];
-    for (const s of spec.series) if (s.label) items.push({ label: s.label, cls: s.cls, kind: s.dots ? "dot" : "line" });
-    for (const b of bands) if (b.label) items.push({ label: b.label, cls: b.cls, kind: "band" });
-    for (const b of bars) if (b.label) items.push({ label: b.label, cls: b.cls, kind: "bar" });
-    for (const h of spec.hlines || []) if (h.label) items.push({ label: h.label, cls: h.cls, kind: "dash" });
-    if ((spec.markers || []).length) items.push({ label: spec.markerLabel || "anomaly", cls: "anom", kind: "line" });
-    legend(svg, items, L, 14);
+    legend(svg, rows, L, 14);
     container.appendChild(svg);
     return svg;
   }
@@ -174,9 +194,11 @@ const TubePlots = (() => {
         "aria-label": `${s.name}: ${s.label}` });
       const x = px(s.start), w = Math.max(2, px(s.end) - px(s.start) - 2);
       g.appendChild(el("rect", { class: `chip ${s.state}`, x: x + 1, y: T, width: w, height: BAR, rx: 3 }));
-      g.appendChild(el("text", { x: x + w / 2, y: T + 18, "text-anchor": "middle", class: "seg-name" }, s.name));
       const arrow = { rising: "\u2191", falling: "\u2193", steady: "\u2192", none: "" }[s.trend] || "";
-      g.appendChild(el("text", { x: x + w / 2, y: T + 34, "text-anchor": "middle" }, `${s.short} ${arrow}`.trim()));
+      if (w >= 7 * Math.max(s.name.length, s.short.length + 2)) {  // else the tooltip says it
+        g.appendChild(el("text", { x: x + w / 2, y: T + 18, "text-anchor": "middle", class: "seg-name" }, s.name));
+        g.appendChild(el("text", { x: x + w / 2, y: T + 34, "text-anchor": "middle" }, `${s.short} ${arrow}`.trim()));
+      }
       g.appendChild(el("title", {}, `${s.name}: ${s.label}`));
       g.addEventListener("click", () => spec.onPick(s.id));
       g.addEventListener("keydown", (e) => { if (e.key === "Enter") spec.onPick(s.id); });

@@ -36,7 +36,7 @@ def _bad_cases(tmp: Path) -> Iterator[tuple[str, bytes, str, str | None, str]]:
     yield "malformed PCD", b"VERSION 0.7\nFIELDS x y z\nGARBAGE\n", "a.pcd", "reference", "PCD"
     yield "truncated PCD", good[: header_end + 1000], "t.pcd", "reference", "PCD"
     yield "empty file", b"", "e.pcd", "reference", "empty"
-    yield "unknown format", good, "scan.xyz", "reference", "unknown point-cloud format"
+    yield "unknown format", good, "scan.obj", "reference", "unknown point-cloud format"
     yield "no extension", good, "scan", "reference", "unknown point-cloud format"
     yield "wrong kind", good, "k.pcd", "baseline", "wrong kind 'baseline'"
     yield "PLY named PCD", cloud_bytes(SMALL, ".ply", tmp), "p.pcd", "reference", "PCD"

@@ -66,7 +66,7 @@ def test_malformed_xyz_is_refused_naming_the_problem(
 ) -> None:
     path = tmp_path / "bad.xyz"
     path.write_text(text)
-    with pytest.raises(PointCloudFormatError, match="bad.xyz") as err:
+    with pytest.raises(PointCloudFormatError, match="^XYZ file") as err:
         read_point_cloud(path)
     assert problem in str(err.value)
 
@@ -163,6 +163,6 @@ def test_malformed_e57_files_are_refused_naming_the_problem(tmp_path: Path) -> N
         path.write_bytes(content)
         with pytest.raises(PointCloudFormatError) as err:
             read_point_cloud(path)
-        assert name in str(err.value) and problem in str(err.value), (name, err.value)
+        assert str(err.value).startswith("E57 file") and problem in str(err.value), (name, err)
     with pytest.raises(PointCloudFormatError, match="exceed the limit of 100 points"):
         read_point_cloud(good, max_points=100)

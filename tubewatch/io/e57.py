@@ -25,8 +25,7 @@ SIGNATURE = b"ASTM-E57"
 
 def read_e57(path: str | os.PathLike[str], max_points: int) -> LoadedCloud:
     """Read an E57 file into a PointCloud (see the module)."""
-    name = Path(path).name
-    where = f"E57 file {name!r}"
+    where = "E57 file"  # callers name the path (an upload's is a temporary name)
     with Path(path).open("rb") as f:
         head = f.read(48)
     if len(head) < 48 or not head.startswith(SIGNATURE):

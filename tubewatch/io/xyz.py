@@ -68,9 +68,8 @@ def _column_names(tokens: list[str], count: int, where: str) -> list[str]:
 
 def read_xyz(path: str | os.PathLike[str], max_points: int) -> LoadedCloud:
     """Read an XYZ / ASCII file (see the module) into a PointCloud."""
-    name = Path(path).name
     raw = Path(path).read_bytes()
-    where = f"XYZ file {name!r}"
+    where = "XYZ file"  # callers name the path (an upload's is a temporary name)
     if b"\0" in raw[:65536]:
         raise PointCloudFormatError(f"{where} holds NUL bytes: a binary file, not ASCII points")
     try:
