@@ -49,9 +49,11 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
         text = action.help or ""
-        if action.default in (None, False, argparse.SUPPRESS) or action.default == []:
+        if action.default in (None, False, "", argparse.SUPPRESS) or action.default == []:
             return text
-        if "%(default)" in text or not action.option_strings:
+        # Help that already says its default (e.g. one read from the environment, perhaps a
+        # secret) is left as it is.
+        if "default" in text.lower() or not action.option_strings:
             return text
         return f"{text} (default: %(default)s)" if text else "default: %(default)s"
 

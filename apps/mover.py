@@ -527,6 +527,7 @@ def build_mover_parser() -> argparse.ArgumentParser:
         "--start-time",
         "--start-time-s",
         dest="start_time_s",
+        metavar="S",
         type=float,
         default=0.0,
         help="time of the first line, s",

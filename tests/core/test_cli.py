@@ -210,3 +210,12 @@ def test_the_progress_bar_shows_elapsed_time_and_eta() -> None:
         on_progress(0.5, "detect")
     text = err.getvalue().replace("\r", "\n").strip().splitlines()[-1]
     assert "50%" in text and "<" in text and text.endswith(", detect"), text
+
+
+def test_help_never_shows_a_token_from_the_environment(monkeypatch) -> None:  # noqa: ANN001
+    from apps.mover import build_mover_parser
+
+    monkeypatch.setenv("TUBEWATCH_TOKEN", "tw_secret_value")
+    text = build_mover_parser().format_help()
+    assert "tw_secret_value" not in text
+    assert "--length M, --length-m M" in text and "(default: 20.0)" in text
