@@ -219,6 +219,11 @@ def track_comparison(session: Session, comparison_id: int) -> None:
     comparison = session.get(Comparison, comparison_id)
     if comparison is None or comparison.status != "done":
         return
+    # One tracker per segment at a time (PostgreSQL; SQLite writes one at a time anyway): a
+    # second worker's run waits here, then sees the first's tracks.
+    session.execute(
+        sa.select(Segment.id).where(Segment.id == comparison.segment_id).with_for_update()
+    )
     runs = _epoch_runs(session, comparison.segment_id, comparison.reference_scan_id)
     if not runs or runs[-1].id != comparison.id:
         # A newer run exists, or a later comparison of this scan replaced this one.

@@ -262,6 +262,12 @@ function showGeometry(points) {
     xLabel: "run date (UTC)", yLabel: circular ? "diameter [mm]" : "size [mm]",
     empty: points.length ? "no diameter, width or height measured yet" : "no finished comparison yet",
   });
+  TubePlots.linePlot($("geometry-gradient-plot"), {
+    xs,
+    series: [{ ys: points.map((p) => p.gradient_percent), cls: "s-line", label: "mean gradient [%]", dots: true }],
+    xFormat: dayTick, xLabel: "run date (UTC)", yLabel: "gradient [%]",
+    empty: "no gradient measured yet",
+  });
   const last = points[points.length - 1];
   const parts = [];
   if (last) {
