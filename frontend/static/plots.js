@@ -93,7 +93,8 @@ const TubePlots = (() => {
     for (const h of spec.hlines || []) ys.push(h.y);
     const finiteXs = xs.filter((x) => x !== null);
     if (!finiteXs.length || !ys.length) {
-      svg.appendChild(el("text", { x: W / 2, y: H / 2, "text-anchor": "middle" }, spec.empty || "no data"));
+      svg.setAttribute("viewBox", `0 0 ${W} 40`);
+      svg.appendChild(el("text", { x: W / 2, y: 24, "text-anchor": "middle" }, spec.empty || "no data"));
       container.appendChild(svg);
       return svg;
     }
