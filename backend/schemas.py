@@ -25,6 +25,9 @@ Role = Literal["mover", "operator", "admin"]
 ScanKind = Literal["reference", "comparison"]
 JobStatus = Literal["queued", "running", "done", "failed"]
 ReviewStatus = Literal["new", "acknowledged", "false_positive", "resolved"]
+TrackState = Literal["new", "persisting", "growing"]
+TrackStatus = Literal["open", "gone", "accepted"]
+SectionShape = Literal["circular", "rectangular", "unknown"]
 
 # --- the bounds of every value a client sends -------------------------------------------
 
@@ -152,6 +155,7 @@ class SegmentCreate(_Request):
 
 class SegmentReference(_Request):
     scan_id: DbId
+    reason: Text = Field(default="", description="Kept on record.")
 
 
 class SegmentPublic(_Public):
@@ -329,6 +333,9 @@ class ComparisonPublic(_Public):
     registration: dict[str, Any] | None
     timings_s: dict[str, Any] | None
     tube: dict[str, Any] | None = None
+    scan_tube: dict[str, Any] | None = Field(
+        default=None, description="The comparison scan's own tube geometry (same measures)."
+    )
     geometry: ComparisonGeometryPublic | None = None
     error: str | None
     trigger: str
@@ -378,6 +385,12 @@ class AnomalyPublic(_Public):
     reviewed_by: str | None
     reviewed_at: datetime | None
     review_note: str
+    track_id: int | None = Field(
+        default=None, description="The object this is one sighting of (GET /tracks/{id})."
+    )
+    track_state: TrackState | None = Field(
+        default=None, description="new | persisting | growing, against the previous run"
+    )
     created_at: datetime
 
 
@@ -394,6 +407,139 @@ class AnomalyReview(_Request):
         description="new | acknowledged | false_positive | resolved",
     )
     note: Text = ""
+
+
+# --- history: tracks, reference changes, geometry over time, the tube's overview --------
+
+
+class AnomalyTrackPublic(_Public):
+    """One object followed through a segment's runs against one reference.
+
+    status: open (in the latest run), gone (a later run no longer shows it), accepted (a new
+    reference was chosen while it was open). The measures are its latest sighting's."""
+
+    id: int
+    segment_id: int
+    reference_scan_id: int | None
+    status: TrackStatus
+    kind: str
+    chainage_m: float
+    centroid: list[float]
+    size_m: float
+    max_deviation_m: float
+    peak_deviation_m: float
+    occurrences: int
+    first_comparison_id: int | None
+    last_comparison_id: int | None
+    ended_comparison_id: int | None
+    reference_change_id: int | None
+    first_seen_at: datetime
+    last_seen_at: datetime
+    ended_at: datetime | None
+    latest_state: TrackState | None = None
+
+
+class AnomalyTracksPublic(BaseModel):
+    data: list[AnomalyTrackPublic]
+    count: int
+
+
+class TrackEventPublic(BaseModel):
+    """One run in a track's life: the anomaly it showed, or the run that no longer showed it
+    (``gone``), or the reference change that accepted it (``accepted``)."""
+
+    state: Literal["new", "persisting", "growing", "gone", "accepted"]
+    comparison_id: int | None
+    scan_id: int | None
+    measured_at: datetime | None
+    anomaly: AnomalyPublic | None = None
+    reference_change_id: int | None = None
+
+
+class AnomalyTrackHistoryPublic(AnomalyTrackPublic):
+    timeline: list[TrackEventPublic]
+
+
+class RebaselineCreate(BaseModel):
+    """Accept a finished comparison's scan as the segment's new reference."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    comparison_id: int
+    reason: str = Field(
+        min_length=3, max_length=10_000, description="Why (maintenance done, ...): on record."
+    )
+
+
+class ReferenceChangePublic(_Public):
+    id: int
+    segment_id: int
+    previous_scan_id: int | None
+    scan_id: int | None
+    comparison_id: int | None
+    reason: str
+    changed_by: str
+    changed_at: datetime
+
+
+class ReferenceChangesPublic(BaseModel):
+    data: list[ReferenceChangePublic]
+    count: int
+
+
+class GeometryPointPublic(BaseModel):
+    """The tube's geometry as one scan saw it. Lengths in metres, gradient in per cent;
+    diameter and ovality only for circular sections, width and height for rectangular ones."""
+
+    source: Literal["reference", "comparison"]
+    comparison_id: int
+    scan_id: int
+    measured_at: datetime | None
+    section: SectionShape | None
+    diameter_m: float | None = None
+    ovality: float | None = None
+    width_m: float | None = None
+    height_m: float | None = None
+    gradient_percent: float | None = None
+    min_clearance_m: float | None = None
+
+
+class GeometryHistoryPublic(BaseModel):
+    segment_id: int
+    data: list[GeometryPointPublic]
+    count: int
+
+
+class LastRunPublic(BaseModel):
+    scan_id: int
+    mover_run_id: str | None
+    measured_at: datetime
+
+
+class SegmentOverviewPublic(BaseModel):
+    """One segment on the tube's chainage strip.
+
+    anomaly_counts: anomalies of its last comparisons (at most 8), oldest first; trend:
+    rising / falling / steady from the last two of them, none with fewer than two."""
+
+    segment: SegmentPublic
+    last_run: LastRunPublic | None
+    latest_comparison: ComparisonPublic | None
+    open_alarm_level: Literal["warning", "critical"] | None
+    open_alarm_id: int | None
+    open_tracks: int
+    new_tracks: int
+    growing_tracks: int
+    anomaly_counts: list[int]
+    trend: Literal["rising", "falling", "steady", "none"]
+
+
+class TubeOverviewPublic(BaseModel):
+    tube: TubePublic
+    chainage_start_m: float | None
+    chainage_end_m: float | None
+    open_alarms: int
+    segments: list[SegmentOverviewPublic]
 
 
 # --- viewer links and reports ----------------------------------------------------------
@@ -420,11 +566,21 @@ class ViewerSessionPublic(BaseModel):
 
 
 class DeviationProfilePublic(BaseModel):
-    """|deviation| per chainage bin of both clouds (empty bins are None).
+    """|deviation| per chainage bin of both clouds (empty bins are None), and what the change
+    decision rested on there.
 
     chainage_m: (B,) bin centres, tube chainage.  comparison_max_mm, comparison_p95_mm,
     reference_max_mm, reference_p95_mm: (B,), the max and the 95th percentile of |deviation| of
-    the points in a bin.  threshold_mm: the comparison's threshold.
+    all the points in a bin (context: noise, edges and shadows included).  threshold_mm: the
+    comparison's threshold.
+
+    The decision's measures (``decision`` False for comparisons stored before they were kept):
+    comparison_changed_max_mm / reference_changed_max_mm: max |deviation| of the points that
+    changed (appeared or moved in / went missing or moved out), None where none did;
+    lod_median_mm, lod_p95_mm: the tolerance the points were held to (max of the threshold and
+    the level of detection), median and 95th percentile; anomaly_points_per_m: changed or
+    anomaly points that belong to an anomaly, per metre; other_changed_per_m: changed points in
+    no anomaly (too small or unconfirmed), per metre.
     """
 
     model_config = ConfigDict(frozen=True)
@@ -438,6 +594,13 @@ class DeviationProfilePublic(BaseModel):
     reference_max_mm: list[float | None]
     reference_p95_mm: list[float | None]
     points: int
+    decision: bool = False
+    comparison_changed_max_mm: list[float | None] = Field(default_factory=list)
+    reference_changed_max_mm: list[float | None] = Field(default_factory=list)
+    lod_median_mm: list[float | None] = Field(default_factory=list)
+    lod_p95_mm: list[float | None] = Field(default_factory=list)
+    anomaly_points_per_m: list[float] = Field(default_factory=list)
+    other_changed_per_m: list[float] = Field(default_factory=list)
 
 
 # --- health -----------------------------------------------------------------------------

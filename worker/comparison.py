@@ -29,6 +29,8 @@ from backend.core.context import ServiceContext
 from backend.core.storage import sha256_of
 from backend.models import Anomaly, Artefact, Comparison, Scan, Segment, utcnow
 from backend.services.chainage import file_to_tube_m
+from backend.services.history import track_comparison
+from tubewatch.io.decision import DecisionArtefact
 from tubewatch.io.viewer import ViewerArtefact
 from tubewatch.scan.geometry import ScannerGeometry
 
@@ -191,6 +193,32 @@ def _viewer_artefact(result: Any, chainage_start_m: float) -> ViewerArtefact:
     )
 
 
+def _decision_artefact(result: Any) -> DecisionArtefact:
+    """Per point, changed or not and the tolerance it was held to (the pictures' measures)."""
+    changes = result.changes
+    return DecisionArtefact(
+        reference_changed=changes.reference.changed,
+        comparison_changed=changes.comparison.changed,
+        reference_lod_m=changes.reference.lod_m,
+        comparison_lod_m=changes.comparison.lod_m,
+    )
+
+
+def _scan_tube_summary(result: Any, params: Any) -> dict[str, Any]:
+    """The tube as the comparison scan saw it (the core measures the reference's): the same
+    analysis on the aligned comparison, so the geometry can be followed run by run."""
+    from tubewatch.compare.tube import analyse_tube
+
+    profile = analyse_tube(
+        result.aligned_comparison.points,
+        params.tube,
+        chainage_origin_m=float(result.reference_origin[0]),
+    )
+    summary: dict[str, Any] = profile.summary()
+    summary["min_clearance_m"] = result.tube.min_clearance_m
+    return dict(_finite_or_none(summary))
+
+
 def _write_json(path: Path, data: Any) -> None:
     import json
 
@@ -276,8 +304,10 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
         on_progress(PIPELINE_END, "store")
         artefact = _viewer_artefact(result, segment.chainage_start_m)
         viewer = ctx.storage.write("artefacts", ".npz", artefact.write)
+        decision = ctx.storage.write("artefacts", ".npz", _decision_artefact(result).write)
         tube_json = _finite_or_none(result.tube.to_json_dict())
         tube_file = ctx.storage.write("artefacts", ".json", lambda p: _write_json(p, tube_json))
+        scan_tube = _scan_tube_summary(result, params)
     except TRANSIENT:
         raise
     except Exception as exc:  # bad data or a failing pipeline: the job fails with the reason
@@ -318,6 +348,14 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
         ),
         Artefact(
             comparison_id=comparison_id,
+            name="decision",
+            path=decision.path,
+            sha256=decision.sha256,
+            size_bytes=decision.size_bytes,
+            media_type="application/octet-stream",
+        ),
+        Artefact(
+            comparison_id=comparison_id,
             name="tube",
             path=tube_file.path,
             sha256=tube_file.sha256,
@@ -340,6 +378,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
                 registration=_finite_or_none(result.registration.to_json_dict()),
                 timings_s=_finite_or_none(dict(result.timings_s)),
                 tube_summary=tube_json["summary"],
+                scan_tube_summary=scan_tube,
                 geometry={
                     "stored": stored_geometry,
                     "used": {
@@ -360,6 +399,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
         session.execute(sa.delete(Anomaly).where(Anomaly.comparison_id == comparison_id))
         session.execute(sa.delete(Artefact).where(Artefact.comparison_id == comparison_id))
         session.add_all([*anomalies, *artefacts])
+        track_comparison(session, comparison_id)  # the same objects in earlier runs
         # The alarm and its webhook outbox rows commit with the result, or not at all.
         messages = on_comparison_done(session, comparison_id, anomalies, ctx.settings.public_url)
     log.info("comparison %s done: %d anomalies", comparison_id, len(anomalies))
