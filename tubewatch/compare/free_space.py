@@ -49,7 +49,7 @@ class FreeSpaceParams(BaseModel):
     min_free_fraction: float = 0.8
     """Share of a line's returns in the window that must pass beyond the query."""
     min_ray_returns: int = 3
-    """Fewer returns in the window than this do not make a line there."""
+    """The bracketing lines together must hold at least this many returns in the window."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,7 +207,7 @@ def _rows(
             through[:, k] += np.where(c > 0, np.where(m > rng + tol_m, c, 0.0), 0.0)
             reach[:, k] += np.where(c > 0, np.where(m > rng - tol_m, c, 0.0), 0.0)
             xsum[:, k] += c * mx
-    line = total >= params.min_ray_returns
+    line = total >= 1
     with np.errstate(invalid="ignore", divide="ignore"):
         x = np.where(line, xsum / total, np.nan)
         free = line & (through >= params.min_free_fraction * total)
@@ -276,6 +276,12 @@ def _spanning_test(
     first_lo = np.where(lo_side, cols, -1).max(axis=1)
     last_hi = np.where(hi_side, cols, 2 * J + 1).min(axis=1)
     found = (first_lo >= 0) & (last_hi <= 2 * J)
+    # The bracketing lines must hold enough returns between them to vouch for free space.
+    sel = np.arange(len(queries))
+    enough = (
+        rows.total[sel, np.clip(first_lo, 0, 2 * J)] + rows.total[sel, np.clip(last_hi, 0, 2 * J)]
+    ) >= params.min_ray_returns
+    found &= enough
     span = found[:, None] & (cols >= first_lo[:, None]) & (cols <= last_hi[:, None])
     in_span = span & rows.line
     all_free = ~np.any(in_span & ~rows.free, axis=1)
