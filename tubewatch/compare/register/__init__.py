@@ -68,8 +68,10 @@ class RegistrationParams(BaseModel):
     """Any other direction is degenerate below this."""
     along_track: AlongTrackParams | None = AlongTrackParams()
     """Fix x, scale and shears from fixtures (tube scans); None: keep ICP's x."""
-    pooled_planes: bool = True
-    """Fit each target plane to its voxel's 26 neighbours as well (False: to the voxel alone)."""
+    pooled_planes_above_spacing_m: float = 0.02
+    """Where scan lines are farther apart than this, each target plane is fitted to its voxel's
+    26 neighbours as well (a voxel then holds one line: no plane of its own); closer, to the
+    voxel alone (pooled planes on a curved wall lean, and turn a round tube about its axis)."""
     translation_eps_m: float = 1e-4
     rotation_eps_rad: float = 1e-5
     global_fallback_voxel_m: float = 0.10
@@ -200,7 +202,9 @@ def register(
     on_progress(0.05, "register: downsample")
     if reference_map is None:
         reference_map = build_voxel_map(ref, params.voxel_size_m, with_covariance=True)
-    planes = fit_planes(reference_map, min_points=4, pooled=params.pooled_planes)
+    spacing_ref = estimate_line_spacing(ref)
+    pooled = spacing_ref > params.pooled_planes_above_spacing_m
+    planes = fit_planes(reference_map, min_points=4, pooled=pooled)
     if int(planes.well_defined.sum()) < 50:
         raise ValueError(
             f"the reference has only {int(planes.well_defined.sum())} planar patches: "
@@ -235,7 +239,7 @@ def register(
         )
         # 2. The axis from the fixtures; 3. the cross-section again with every surface, now
         # that fixtures meet their own counterparts; 4. the axis once more.
-        ctx = _AlongTrackContext(ref, cmp, T_init, at, estimate_line_spacing(ref))
+        ctx = _AlongTrackContext(ref, cmp, T_init, at, spacing_ref)
         T, fit = ctx.step(icp.T)
         on_progress(0.6, "register: icp")
         again = params.model_copy(update={"max_iterations": 12})

@@ -71,6 +71,14 @@ class Measurement:
     z_m: float
     lo_m: float
     hi_m: float
+    margin_m: float = 0.0
+    """How much of each side of [lo_m, hi_m] is safety margin, not the lines' evidence."""
+
+    @property
+    def sigma_m(self) -> float:
+        """1-sigma error of the middle shift, as if uniform over the whole interval (margin
+        included: a line misread at an end is what the margin is for)."""
+        return (self.hi_m - self.lo_m) / np.sqrt(12.0)
 
     @property
     def shift_m(self) -> float:
@@ -290,7 +298,9 @@ def measure_shifts(
         if not lo <= hi:
             continue  # the ends disagree: the fixture changed, or was seen differently
         c = Pr.mean(axis=0)
-        out.append(Measurement(float(0.5 * (lr[0] + lr[-1])), float(c[1]), float(c[2]), lo, hi))
+        out.append(
+            Measurement(float(0.5 * (lr[0] + lr[-1])), float(c[1]), float(c[2]), lo, hi, margin)
+        )
     return out
 
 
@@ -321,7 +331,7 @@ def fit_shifts(measurements: list[Measurement], params: AlongTrackParams) -> Alo
         )
     pos = np.array([[m.x_m, m.y_m, m.z_m] for m in measurements])
     s = np.array([m.shift_m for m in measurements])
-    err = np.maximum(np.array([m.half_width_m for m in measurements]) / np.sqrt(3.0), 1e-3)
+    err = np.maximum(np.array([m.sigma_m for m in measurements]), 1e-3)
     centre = pos.mean(axis=0)
     X = np.column_stack([np.ones(n), pos - centre])
     prior = np.array(
@@ -345,9 +355,9 @@ def fit_shifts(measurements: list[Measurement], params: AlongTrackParams) -> Alo
         inl = again
     dof = max(int(inl.sum()) - 1, 1)
     chi2 = float(np.sum(res[inl] ** 2 / err[inl] ** 2) / dof)
-    # Fixtures that agree better than their intervals say (intervals are widened for safety)
-    # earn a smaller uncertainty, by at most the root of ten.
-    cov = max(chi2, 0.1) * np.linalg.inv(H)
+    # Fixtures that agree better than their intervals say earn a smaller uncertainty, by at
+    # most half.
+    cov = max(chi2, 0.25) * np.linalg.inv(H)
     fit = AlongTrackFit(
         beta, centre, cov, True, n, int(inl.sum()), params.unfixed_sigma_m, params.bound_sigmas
     )
