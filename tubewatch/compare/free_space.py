@@ -19,7 +19,8 @@ One line alone cannot tell a new object from the end of an old one that registra
 little off, hence lines on both sides, over the whole along-track uncertainty. Where B's rays
 stopped short of r (occlusion, a shadow that moved with an object) or B has no rays there
 (range, field of view), q is not in B's free space: nothing is reported. An uncertain axis
-widens the angle window, so a surface B saw beside q's direction still counts.
+widens the angle window: any return of B there that stopped before q vetoes, since the ray
+that really passed q may be that one.
 
 """
 
@@ -137,9 +138,12 @@ def _bracket_test(
     side_total = np.zeros((2, len(queries)))
     reach = np.zeros(len(queries))
     total_all = np.zeros(len(queries))
+    short = np.zeros(len(queries))
     qx = queries[:, 0]
+    base = _base_bins(image, params)
     for da in range(-int(wa.max()), int(wa.max()) + 1):
         use = np.abs(da) <= wa
+        core = abs(da) <= base
         ja = (ia + da) % n_a
         # A line in the query's own row is on whichever side its mean x says.
         own = image.counts[ix, ja] > 0
@@ -151,13 +155,23 @@ def _bracket_test(
             jxc = np.clip(jx, 0, n_x - 1)
             c = np.where(valid, image.counts[jxc, ja], 0).astype(np.float64)
             m = image.mean_range_m[jxc, ja].astype(np.float64)
+            if not core:
+                # Beyond the base window, where only the axis's uncertainty reaches: any
+                # surface there may be the one this ray would have met.
+                short += np.where(c > 0, np.where(m <= rng + tol_m, c, 0.0), 0.0)
+                continue
             side_total[side] += c
             side_through[side] += np.where(c > 0, np.where(m > rng + tol_m, c, 0.0), 0.0)
             reach += np.where(c > 0, np.where(m > rng - tol_m, c, 0.0), 0.0)
             total_all += c
     enough = (side_total >= params.min_ray_returns).all(axis=0)
     frac = (side_through >= params.min_free_fraction * np.maximum(side_total, 1)).all(axis=0)
-    return np.asarray(enough & frac), np.asarray(enough & (reach >= 0.5 * np.maximum(total_all, 1)))
+    visible = enough & (reach >= 0.5 * np.maximum(total_all, 1))
+    return np.asarray(enough & frac & (short == 0)), np.asarray(visible)
+
+
+def _base_bins(image: RangeImage, params: FreeSpaceParams) -> int:
+    return max(1, int(round(np.deg2rad(params.window_angle_deg) / image.bin_angle_rad)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -191,8 +205,11 @@ def _rows(
     through = np.zeros((q, 2 * J + 1))
     reach = np.zeros((q, 2 * J + 1))
     xsum = np.zeros((q, 2 * J + 1))
+    short = np.zeros((q, 2 * J + 1))
+    base = _base_bins(image, params)
     for da in range(-w_max, w_max + 1):
         use = np.abs(da) <= wa
+        core = abs(da) <= base
         ja = (ia + da) % n_a
         for k, dj in enumerate(range(-J, J + 1)):
             jx = ix + dj
@@ -202,6 +219,9 @@ def _rows(
             if not c.any():
                 continue
             m = image.mean_range_m[jxc, ja].astype(np.float64)
+            if not core:
+                short[:, k] += np.where(c > 0, np.where(m <= rng + tol_m, c, 0.0), 0.0)
+                continue
             mx = np.nan_to_num(image.mean_x_m[jxc, ja].astype(np.float64))
             total[:, k] += c
             through[:, k] += np.where(c > 0, np.where(m > rng + tol_m, c, 0.0), 0.0)
@@ -210,7 +230,7 @@ def _rows(
     line = total >= 1
     with np.errstate(invalid="ignore", divide="ignore"):
         x = np.where(line, xsum / total, np.nan)
-        free = line & (through >= params.min_free_fraction * total)
+        free = line & (through >= params.min_free_fraction * total) & (short == 0)
     return _Rows(line, x, free, total, reach)
 
 

@@ -1,0 +1,84 @@
+"""Anomaly objects from changed points: grouping and the kinds (appeared, missing, displaced)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tubewatch.compare.objects import (
+    ObjectParams,
+    add_envelope_intrusions,
+    build_anomalies,
+    group_points,
+)
+
+PARAMS = ObjectParams()
+
+
+def blob(centre: tuple[float, float, float], n: int = 200, size: float = 0.1) -> np.ndarray:
+    rng = np.random.default_rng(abs(hash(centre)) % 2**32)
+    return np.asarray(centre) + rng.uniform(-size / 2, size / 2, (n, 3))
+
+
+def test_points_in_touching_voxels_group_and_stray_points_do_not() -> None:
+    pts = np.vstack([blob((1.0, 0.0, 0.5)), blob((3.0, 0.0, 0.5)), [[5.0, 0.0, 0.5]]])
+    g = group_points(pts, np.ones(len(pts), dtype=bool), PARAMS)
+    assert g.n_groups == 2
+    assert g.labels[-1] == -1
+    assert len(set(g.labels[:200])) == 1 and len(set(g.labels[200:400])) == 1
+
+
+def _anomalies(cmp_changed: np.ndarray | None, ref_changed: np.ndarray | None):  # noqa: ANN202
+    cmp = np.vstack([blob((2.0, 0.5, 0.3)), blob((6.0, -0.5, 0.3))])
+    ref = np.vstack([blob((2.05, 0.5, 0.3)), blob((9.0, 0.0, 1.0))])
+    cc = np.zeros(len(cmp), bool) if cmp_changed is None else cmp_changed
+    rc = np.zeros(len(ref), bool) if ref_changed is None else ref_changed
+    dev_c, dev_r = np.full(len(cmp), 0.05, np.float32), np.full(len(ref), 0.05, np.float32)
+    return build_anomalies(
+        cmp,
+        dev_c,
+        group_points(cmp, cc, PARAMS, 4),
+        ref,
+        dev_r,
+        group_points(ref, rc, PARAMS, 4),
+        PARAMS,
+        chainage_origin_m=100.0,
+        comparison_line_spacing_m=0.01,
+        reference_line_spacing_m=0.01,
+    )
+
+
+def test_an_appeared_and_a_missing_group_side_by_side_are_one_displaced_object() -> None:
+    cc = np.r_[np.ones(200, bool), np.zeros(200, bool)]
+    rc = np.r_[np.ones(200, bool), np.zeros(200, bool)]
+    objs = _anomalies(cc, rc)
+    assert [a.kind for a in objs.anomalies] == ["displaced"]
+    a = objs.anomalies[0]
+    assert a.chainage_m == np.float64(100.0 + a.centroid[0])
+    assert a.displacement_m is not None and abs(a.displacement_m[0] + 0.05) < 0.02
+    assert (objs.comparison_labels[:200] == 0).all() and (objs.reference_labels[:200] == 0).all()
+
+
+def test_a_lone_group_is_appeared_or_missing() -> None:
+    appeared = _anomalies(np.r_[np.zeros(200, bool), np.ones(200, bool)], None)
+    missing = _anomalies(None, np.r_[np.zeros(200, bool), np.ones(200, bool)])
+    assert [a.kind for a in appeared.anomalies] == ["appeared"]
+    assert [a.kind for a in missing.anomalies] == ["missing"]
+    assert missing.anomalies[0].centroid[0] > 8.5
+
+
+def test_nothing_changed_is_no_anomaly() -> None:
+    objs = _anomalies(None, None)
+    assert objs.anomalies == [] and (objs.comparison_labels == -1).all()
+
+
+def test_points_in_the_envelope_become_a_critical_intrusion() -> None:
+    objs = _anomalies(None, None)
+    cmp = np.vstack([blob((2.0, 0.5, 0.3)), blob((6.0, -0.5, 0.3))])
+    env = np.r_[np.zeros(200, bool), np.ones(200, bool)]
+    out = add_envelope_intrusions(
+        objs, cmp, np.zeros(len(cmp), np.float32), env, PARAMS, chainage_origin_m=100.0
+    )
+    assert [(a.kind, a.severity, a.in_envelope) for a in out.anomalies] == [
+        ("intrusion", "critical", True)
+    ]
+    assert (out.comparison_labels[200:] == 0).all()
