@@ -56,6 +56,7 @@ from tubewatch.simulate import (
     scene_parts,
     simulate_pair,
 )
+from tubewatch.simulate.families import EVALUATION_SEED_START
 
 PILLARS = {"pillar_05": 0.05, "pillar_10": 0.10, "pillar_15": 0.15}
 SHIFTS: dict[str, tuple[float, float, float]] = {
@@ -123,11 +124,13 @@ def _pillar_runs(shift: tuple[float, float, float], quick: bool) -> list[tuple[C
 
 
 def corridor_cells(quick: bool = False) -> list[Cell]:
-    """The paper's matrix (quick: 1.0 m/s only, two shifts, no stretch row)."""
+    """The paper's matrix (quick: 1.0 m/s only, two shifts, no stretch row), on evaluation
+    seeds; plus all three pillars moved 25 mm along x in one run (at 40 Hz, 0.3 and 0.5 m/s),
+    the case that pulls an along-track fit that trusts the pillars."""
     rates, speeds = (RATES_HZ, (1.0,)) if quick else (RATES_HZ, SPEEDS_MPS)
     shifts = {k: SHIFTS[k] for k in ("x+2.5cm", "y+5cm")} if quick else SHIFTS
     cells: list[Cell] = []
-    seed = 0
+    seed = EVALUATION_SEED_START + 300_000
     for hz in rates:
         for v in speeds:
             labelled = [(label, shift, False) for label, shift in shifts.items()]
@@ -140,6 +143,13 @@ def corridor_cells(quick: bool = False) -> list[Cell]:
             for _ in range(1 if quick else UNCHANGED_SEEDS):
                 cells.append(Cell("corridor", "unchanged", hz, v, seed, ()))
                 seed += 1
+    if not quick:
+        together = tuple(
+            Change(kind="move", target=p, displacement_m=SHIFTS["x+2.5cm"]) for p in PILLARS
+        )
+        for v in (0.3, 0.5):
+            cells.append(Cell("corridor", "x+2.5cm all three", 40.0, v, seed, together))
+            seed += 1
     return cells
 
 
@@ -171,8 +181,9 @@ def tube_cells(quick: bool = False) -> list[Cell]:
     speeds = (1.0,) if quick else TUBE_SPEEDS_MPS
     cells: list[Cell] = []
     for k, v in enumerate(speeds):
-        cells.append(Cell("tube", "changed", 20.0, v, 100 + 2 * k, tube_changes()))
-        cells.append(Cell("tube", "unchanged", 20.0, v, 101 + 2 * k, ()))
+        seed = EVALUATION_SEED_START + 400_000 + 2 * k
+        cells.append(Cell("tube", "changed", 20.0, v, seed, tube_changes()))
+        cells.append(Cell("tube", "unchanged", 20.0, v, seed + 1, ()))
     return cells
 
 
@@ -221,6 +232,7 @@ def run_cell(cell: Cell, params: PipelineParams = PipelineParams()) -> dict[str,
         "registration_rmse_mm": 1000 * result.registration.rmse_m,
         "degenerate_axes": list(result.registration.degenerate_axes),
         "compare_s": result.timings_s["total"],
+        "unconfirmed": result.unconfirmed_changes,
         "timings_s": dict(result.timings_s),
         "simulate_s": sim_s,
         "anomalies": [
@@ -349,8 +361,17 @@ def _scene_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
     for r in records:
         for fa in r["score"]["false_alarms"]:
             fa_parts[fa["on_part"]] = fa_parts.get(fa["on_part"], 0) + 1
+    slow40 = [
+        c
+        for r in main
+        if r["rotation_hz"] == 40.0 and r["speed_mps"] <= 0.5
+        for c in r["score"]["changes"]
+    ]
     return {
         "runs": len(records),
+        "paper_40hz_to_0_5_found": sum(c["found"] for c in slow40),
+        "paper_40hz_to_0_5_changes": len(slow40),
+        "unconfirmed": sum(r.get("unconfirmed", 0) for r in records),
         "samplable_changes": len(samplable),
         "samplable_found": len(samplable) - len(missed),
         "samplable_missed": missed,
@@ -400,6 +421,12 @@ def _goal_text(name: str, s: dict[str, Any]) -> list[str]:
         f"{fmt(s['registration_error_mm_median'])} mm, "
         f"max {fmt(s['registration_error_mm_max'])} mm."
     )
+    if s["paper_40hz_to_0_5_changes"]:
+        text += (
+            f" The paper's matrix at 40 Hz up to 0.5 m/s: {s['paper_40hz_to_0_5_found']} / "
+            f"{s['paper_40hz_to_0_5_changes']} found."
+        )
+    text += f" Unconfirmed single-line changes (not raised): {s['unconfirmed']}."
     if s["stretch_changes"]:
         text += (
             f" Stretch (1 cm): {s['stretch_found']} / {s['stretch_changes']} found "

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from benchmarks.evaluate import core_fingerprint, emit, markdown_table, score_run
+from benchmarks.evaluate import core_fingerprint, emit, fmt, markdown_table, score_run
 from tubewatch.compare.pipeline import PipelineParams, compare
 from tubewatch.scan.geometry import ScannerGeometry
 from tubewatch.scan.types import PointCloud
@@ -58,8 +58,16 @@ def _without_viewpoint(cloud: PointCloud) -> PointCloud:
     return PointCloud(cloud.points, cloud.fields, cloud.origin, cloud.width, cloud.height)
 
 
-def run_one(seed: int, geometry: str, params: PipelineParams = PipelineParams()) -> dict:
-    scn = random_scenario(seed)
+def run_one(
+    seed: int,
+    geometry: str,
+    params: PipelineParams = PipelineParams(),
+    *,
+    changed: bool | None = None,
+    move_m: tuple[float, float] = (0.025, 0.06),
+    label: str = "",
+) -> dict:
+    scn = random_scenario(seed, changed=changed, move_m=move_m)
     t0 = time.perf_counter()
     pair = simulate_pair(scn.params)
     sim_s = time.perf_counter() - t0
@@ -83,6 +91,7 @@ def run_one(seed: int, geometry: str, params: PipelineParams = PipelineParams())
         )
     return {
         "seed": seed,
+        "set": label,
         "family": scn.family,
         "geometry": geometry,
         "description": scn.description,
@@ -95,10 +104,24 @@ def run_one(seed: int, geometry: str, params: PipelineParams = PipelineParams())
                 **c,
                 "magnitude_m": info[c["object"]].magnitude_m,
                 "move_x_m": info[c["object"]].move_x_m,
+                "size_x_m": info[c["object"]].size_x_m,
+                # Sampled on two lines or more by both scans: a change then never rests on a
+                # single line (which, where lines are sparse, is counted unconfirmed).
+                "two_lines": bool(
+                    c["samplable"]
+                    and info[c["object"]].size_x_m >= 2 * scn.line_spacing_m
+                    and (
+                        abs(info[c["object"]].move_x_m) <= 0.5 * info[c["object"]].magnitude_m
+                        or abs(info[c["object"]].move_x_m) >= 2 * scn.line_spacing_m
+                    )
+                ),
             }
             for c in score.to_json_dict()["changes"]
         ],
         "unconfirmed": result.unconfirmed_changes,
+        "geometry_used": None
+        if result.reference_geometry is None
+        else result.reference_geometry.model_dump(mode="json"),
         "axis_error_mm": axis_err,
         "registration_notes": list(result.registration.notes),
         "compare_s": result.timings_s["total"],
@@ -137,6 +160,14 @@ def summarise(records: list[dict]) -> dict[str, Any]:
         big = [(r, c) for r in rs for c in r["changes"] if c["magnitude_m"] >= 0.025 - 1e-9]
         samp = [(r, c) for r, c in big if c["samplable"]]
         found = sum(c["found"] for _, c in samp)
+        two = [(r, c) for r, c in samp if c.get("two_lines")]
+        small = [
+            (r, c)
+            for r in rs
+            for c in r["changes"]
+            if c["truth_kind"] == "displaced" and c["magnitude_m"] < 0.025 - 1e-9
+        ]
+        found_two = sum(c["found"] for _, c in two)
         out[geometry] = {
             "runs": len(rs),
             "unchanged_runs": len(unchanged),
@@ -152,6 +183,13 @@ def summarise(records: list[dict]) -> dict[str, Any]:
             "samplable_found": found,
             "recall_samplable": found / len(samp) if samp else None,
             "recall_samplable_95": wilson(found, len(samp)),
+            "small_moves": len(small),
+            "small_moves_samplable": sum(bool(c["samplable"]) for _, c in small),
+            "small_moves_found": sum(c["found"] for _, c in small),
+            "small_moves_samplable_found": sum(c["found"] for _, c in small if c["samplable"]),
+            "two_line_changes": len(two),
+            "two_line_found": found_two,
+            "recall_two_lines_95": wilson(found_two, len(two)),
             "all_changes": len(big),
             "all_found": sum(c["found"] for _, c in big),
             "missed": [
@@ -203,12 +241,17 @@ def markdown(summary: dict[str, Any], seeds: str) -> str:
             [
                 geometry,
                 f"{s['runs']} ({s['unchanged_runs']} unchanged)",
-                f"{s['false_alarms_unchanged']} in {s['unchanged_km']:.2f} km: "
+                "-"
+                if not s["unchanged_km"]
+                else f"{s['false_alarms_unchanged']} in {s['unchanged_km']:.2f} km: "
                 f"{s['false_alarms_per_km_unchanged']:.2f}/km [{lo:.2f}, {hi:.2f}]",
                 f"{s['false_alarms_all']} in {s['km_all']:.2f} km: "
-                f"{s['false_alarms_per_km_all']:.2f}/km [{alo:.2f}, {ahi:.2f}]",
-                f"{s['samplable_found']} / {s['samplable_changes']} "
+                f"{fmt(s['false_alarms_per_km_all'], 2)}/km [{alo:.2f}, {ahi:.2f}]",
+                "-"
+                if not s["samplable_changes"]
+                else f"{s['samplable_found']} / {s['samplable_changes']} "
                 f"({100 * (s['recall_samplable'] or 0):.1f} %) [{100 * rlo:.1f}, {100 * rhi:.1f}]",
+                f"{s['two_line_found']} / {s['two_line_changes']}",
                 f"{s['all_found']} / {s['all_changes']}",
                 f"{s['axis_error_mm_median']:.2f} ({s['axis_error_mm_max']:.2f})",
             ]
@@ -219,6 +262,7 @@ def markdown(summary: dict[str, Any], seeds: str) -> str:
         "FA unchanged runs [95 %]",
         "FA all runs [95 %]",
         ">= 25 mm samplable found [95 %]",
+        "of them on >= 2 lines",
         "all >= 25 mm found",
         "axis error mm, median (max)",
     ]
@@ -230,6 +274,12 @@ def markdown(summary: dict[str, Any], seeds: str) -> str:
             for f, v in s["by_family"].items()
         )
         lines.append(f"- {geometry}: {fams}; unconfirmed single-line changes {s['unconfirmed']}")
+        if s["small_moves"]:
+            lines.append(
+                f"  - moves under 25 mm: {s['small_moves_samplable_found']} / "
+                f"{s['small_moves_samplable']} samplable found ({s['small_moves_found']} / "
+                f"{s['small_moves']} in all)"
+            )
         if s["missed"]:
             lines.append(f"  - missed ({len(s['missed'])}): " + "; ".join(s["missed"]))
         if s["false_alarms_on"]:
@@ -240,18 +290,36 @@ def markdown(summary: dict[str, Any], seeds: str) -> str:
     return "\n".join(lines)
 
 
+SETS = {
+    # name: (first seed, runs (full, quick), changed, move_m)
+    "unchanged": (EVALUATION_SEED_START, (60, 4), False, (0.025, 0.06)),
+    "changed": (EVALUATION_SEED_START + 100_000, (60, 4), True, (0.025, 0.06)),
+    "moves 10 mm": (EVALUATION_SEED_START + 200_000, (20, 2), True, (0.01, 0.01)),
+}
+"""Evaluation sets: unchanged runs for false alarms (at least 1 km in all), changed runs with
+changes of 25 mm or more for recall, and changed runs whose moves are 10 mm (the stretch)."""
+
+
 def run(
-    quick: bool = False, tuning: bool = False, n: int | None = None, geometry: str = "both"
+    quick: bool = False,
+    tuning: bool = False,
+    n: int | None = None,
+    geometry: str = "both",
 ) -> dict:
-    start = 0 if tuning else EVALUATION_SEED_START
-    count = n if n is not None else (6 if quick else 120)
-    seeds = list(range(start, start + count))
+    """The evaluation sets (or, with ``tuning``, tuning seeds from 0, mixed as drawn)."""
     modes = ("given", "estimated") if geometry == "both" else (geometry,)
+    plan: list[tuple[str, int, bool | None, tuple[float, float]]] = []
+    if tuning:
+        plan = [("tuning", s, None, (0.025, 0.06)) for s in range(n if n is not None else 40)]
+    else:
+        for name, (start, counts, changed, move) in SETS.items():
+            count = n if n is not None else counts[1 if quick else 0]
+            plan += [(name, start + i, changed, move) for i in range(count)]
     records = []
     t0 = time.perf_counter()
-    for i, seed in enumerate(seeds):
+    for i, (label, seed, changed, move) in enumerate(plan):
         for mode in modes:
-            rec = run_one(seed, mode)
+            rec = run_one(seed, mode, changed=changed, move_m=move, label=label)
             records.append(rec)
             s = rec["score"]
             fas = ", ".join(fa["on_part"] for fa in s["false_alarms"]) or "-"
@@ -259,30 +327,33 @@ def run(
                 "F" if c["found"] else ("m" if c["samplable"] else "-") for c in rec["changes"]
             )
             print(
-                f"[families {i + 1}/{len(seeds)}] seed {seed} {mode:9s} {rec['description']}: "
-                f"changes [{found}] FA {s['n_false_alarms']} ({fas}) "
+                f"[families {i + 1}/{len(plan)}] {label} seed {seed} {mode:9s} "
+                f"{rec['description']}: changes [{found}] FA {s['n_false_alarms']} ({fas}) "
                 f"axis err {rec['axis_error_mm']:.1f} mm, {rec['compare_s']:.1f} s",
                 flush=True,
             )
-    summary = summarise(records)
-    label = f"{'tuning' if tuning else 'evaluation'} seeds {seeds[0]}-{seeds[-1]}"
+    summary = {
+        label: summarise([r for r in records if r["set"] == label])
+        for label in dict.fromkeys(r["set"] for r in records)
+    }
     fingerprint = core_fingerprint()
+    text = "\n\n".join(markdown(summ, label) for label, summ in summary.items())
     return {
         "benchmark": "families",
-        "seeds": label,
+        "tuning": tuning,
         "wall_s": time.perf_counter() - t0,
         "core_fingerprint": fingerprint,
         "summary": summary,
         "runs": records,
-        "markdown": markdown(summary, label) + f"\n\n(core fingerprint {fingerprint})",
+        "markdown": text + f"\n\n(core fingerprint {fingerprint})",
     }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="6 seeds")
+    parser.add_argument("--quick", action="store_true", help="a few seeds of each set")
     parser.add_argument("--tuning", action="store_true", help="tuning seeds (0...), not evaluation")
-    parser.add_argument("--seeds", type=int, help="number of seeds")
+    parser.add_argument("--seeds", type=int, help="number of seeds (of each set)")
     parser.add_argument("--geometry", choices=("both", "given", "estimated"), default="both")
     parser.add_argument("--out", type=__import__("pathlib").Path)
     args = parser.parse_args()
