@@ -465,7 +465,7 @@ class RebaselineCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    comparison_id: int
+    comparison_id: DbId
     reason: str = Field(
         min_length=3, max_length=10_000, description="Why (maintenance done, ...): on record."
     )

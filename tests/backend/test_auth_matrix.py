@@ -74,6 +74,14 @@ ROLES: dict[str, str] = {
     "DELETE /api/v1/webhooks/{endpoint_id}": ADMIN,
     "GET /api/v1/webhooks/{endpoint_id}/deliveries": ADMIN,
     "POST /api/v1/webhooks/{endpoint_id}/deliveries/{delivery_id}/replay": ADMIN,
+    "GET /api/v1/comparisons/{comparison_id}/export.{fmt}": OPERATOR,
+    "GET /api/v1/runs/{run_id}/export.mcap": OPERATOR,
+    "GET /api/v1/tubes/{tube_id}/overview": OPERATOR,
+    "GET /api/v1/segments/{segment_id}/tracks": OPERATOR,
+    "GET /api/v1/tracks/{track_id}": OPERATOR,
+    "GET /api/v1/segments/{segment_id}/geometry-history": OPERATOR,
+    "GET /api/v1/segments/{segment_id}/reference-history": OPERATOR,
+    "POST /api/v1/segments/{segment_id}/rebaseline": ADMIN,
 }
 
 
@@ -93,6 +101,7 @@ def _operations(client: TestClient) -> list[tuple[str, str, dict[str, Any]]]:
 def _concrete(path: str) -> str:
     """Ids that exist nowhere (the role is checked before the row is looked up)."""
     path = path.replace("{run_id}", "no-such-run").replace("{name}", "viewer")
+    path = path.replace("{fmt}", "las")
     return re.sub(r"\{[a-z_]+_id\}", "987654321", path)
 
 
@@ -162,5 +171,5 @@ def test_each_role_gets_exactly_the_operations_the_table_gives_it(
             else:
                 assert r.status_code == 403, (role, method, path, r.status_code, r.text[:300])
                 body = r.json()
-                assert body["type"] == "urn:tubewatch:problem:wrong-role"
+                assert body["type"] == "urn:tubewatch:problem:wrong-role", (role, method, path, body)
                 assert f"the token is {role}" in body["detail"]

@@ -87,9 +87,10 @@ def test_1_ids_and_skips_beyond_64_bits_are_422_not_500(
         if "{" not in path:
             continue
         concrete = path
-        for name in ("tube_id", "segment_id", "scan_id", "comparison_id", "anomaly_id",
-                     "mover_id", "token_id", "alarm_id", "endpoint_id", "delivery_id"):  # fmt: skip
+        for name in ("tube_id", "segment_id", "scan_id", "comparison_id", "anomaly_id", "mover_id",
+                     "token_id", "alarm_id", "endpoint_id", "delivery_id", "track_id"):  # fmt: skip
             concrete = concrete.replace("{" + name + "}", str(BIG))
+        concrete = concrete.replace("{fmt}", "las")
         if concrete == path:
             continue  # a run id or an artefact's name: no integer
         for method in operations:

@@ -8,11 +8,17 @@ group close to each other are one object that moved: kind "displaced".
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 from scipy import ndimage
+
+AnomalyKind = Literal["appeared", "missing", "displaced", "intrusion"]
+"""appeared: new in the comparison; missing: gone from it; displaced: moved (a pair of both, or
+one end whose cross-section is still beside it); intrusion: inside the vehicle envelope."""
+Severity = Literal["low", "medium", "high", "critical"]
 
 
 class ObjectParams(BaseModel):
@@ -26,7 +32,6 @@ class ObjectParams(BaseModel):
     min_partner_points: int = 4
     """A smaller group still counts as the other half of a displacement (a move along x often
     shows as a full sliver at one end and a few points at the other)."""
-    min_extent_m: float = 0.0
     pair_distance_m: float = 0.20
     """An appeared and a missing group whose boxes lie this close are one displaced object."""
     single_line_max_spacing_m: float = 0.03
@@ -43,7 +48,7 @@ class Anomaly:
     adds the reference origin's x (the segment's position in the tube)."""
 
     id: int
-    kind: str  # appeared | missing | displaced | intrusion
+    kind: AnomalyKind
     centroid: tuple[float, float, float]
     bbox_min: tuple[float, float, float]
     bbox_max: tuple[float, float, float]
@@ -51,7 +56,7 @@ class Anomaly:
     max_deviation_m: float
     mean_deviation_m: float
     n_points: int
-    severity: str  # low | medium | high | critical
+    severity: Severity
     in_envelope: bool = False
     displacement_m: tuple[float, float, float] | None = None
     n_points_comparison: int = 0
@@ -116,7 +121,7 @@ def group_points(
 
 @dataclass(frozen=True)
 class _Group:
-    kind: str
+    kind: AnomalyKind
     points: NDArray[np.float64]
     deviation: NDArray[np.float64]
 
@@ -210,7 +215,11 @@ def build_anomalies(
     anomalies: list[Anomaly] = []
 
     def add(
-        kind: str, a: _Group | None, m: _Group | None, a_id: int | None, m_id: int | None
+        kind: AnomalyKind,
+        a: _Group | None,
+        m: _Group | None,
+        a_id: int | None,
+        m_id: int | None,
     ) -> None:
         parts = [g for g in (a, m) if g is not None]
         pts = np.vstack([g.points for g in parts])
@@ -252,12 +261,12 @@ def build_anomalies(
         add("displaced", appeared[ai], missing[mi], ai, mi)
     for ai, a in enumerate(appeared):
         if ai not in taken and big_a[ai]:
-            kind = "displaced" if _present_nearby(a, ref, params) else "appeared"
-            add(kind, a, None, ai, None)
+            new: AnomalyKind = "displaced" if _present_nearby(a, ref, params) else "appeared"
+            add(new, a, None, ai, None)
     for mi, m in enumerate(missing):
         if mi not in pairs and big_m[mi]:
-            kind = "displaced" if _present_nearby(m, cmp, params) else "missing"
-            add(kind, None, m, None, mi)
+            gone: AnomalyKind = "displaced" if _present_nearby(m, cmp, params) else "missing"
+            add(gone, None, m, None, mi)
     return Objects(anomalies, cmp_labels, ref_labels, len(unconfirmed))
 
 
@@ -294,7 +303,7 @@ def _present_nearby(group: _Group, other: NDArray[np.float64], params: ObjectPar
 
 def _severity(
     max_dev: float, extent: NDArray[np.float64], in_envelope: bool, params: ObjectParams
-) -> str:
+) -> Severity:
     if in_envelope:
         return "critical"
     size = max(max_dev, float(extent.max()))

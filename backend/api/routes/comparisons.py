@@ -64,7 +64,7 @@ def viewer(
 
 @router.get("/{comparison_id}/export.{fmt}", response_class=FileResponse)
 def export(
-    ctx: ContextDep, session: SessionDep, _: OperatorUser, comparison_id: int, fmt: ExportFormat
+    ctx: ContextDep, session: SessionDep, _: OperatorUser, comparison_id: Id, fmt: ExportFormat
 ) -> FileResponse:
     """The reference and the aligned comparison in one cloud for CloudCompare, PDAL or laspy:
     ``las`` / ``laz`` (LAS 1.4, extra bytes) or ``ply`` (scalar fields), with per point

@@ -4,7 +4,7 @@ re-baselining, and a tube's overview (the dashboard's landing page)."""
 import sqlalchemy as sa
 from fastapi import APIRouter
 
-from backend.api.deps import AdminUser, Limit, OperatorUser, SessionDep, Skip
+from backend.api.deps import AdminUser, Id, Limit, OperatorUser, SessionDep, Skip
 from backend.core.db import get_or_404, page
 from backend.models import AnomalyTrack, Comparison, ReferenceChange, Segment, Tube
 from backend.schemas import (
@@ -29,7 +29,7 @@ router = APIRouter(tags=["history"])
 
 
 @router.get("/tubes/{tube_id}/overview", response_model=TubeOverviewPublic)
-def overview(session: SessionDep, _: OperatorUser, tube_id: int) -> TubeOverviewPublic:
+def overview(session: SessionDep, _: OperatorUser, tube_id: Id) -> TubeOverviewPublic:
     """Every segment along the tube: its last run, open alarm, tracked anomalies and trend."""
     return tube_overview(session, get_or_404(session, Tube, tube_id))
 
@@ -38,7 +38,7 @@ def overview(session: SessionDep, _: OperatorUser, tube_id: int) -> TubeOverview
 def list_tracks(
     session: SessionDep,
     _: OperatorUser,
-    segment_id: int,
+    segment_id: Id,
     status: TrackStatus | None = None,
     skip: Skip = 0,
     limit: Limit = 100,
@@ -54,14 +54,14 @@ def list_tracks(
 
 
 @router.get("/tracks/{track_id}", response_model=AnomalyTrackHistoryPublic)
-def read_track(session: SessionDep, _: OperatorUser, track_id: int) -> AnomalyTrackHistoryPublic:
+def read_track(session: SessionDep, _: OperatorUser, track_id: Id) -> AnomalyTrackHistoryPublic:
     """A tracked object and its timeline (new, persisting, growing, then gone or accepted)."""
     return track_history(session, get_or_404(session, AnomalyTrack, track_id))
 
 
 @router.get("/segments/{segment_id}/geometry-history", response_model=GeometryHistoryPublic)
 def read_geometry_history(
-    session: SessionDep, _: OperatorUser, segment_id: int
+    session: SessionDep, _: OperatorUser, segment_id: Id
 ) -> GeometryHistoryPublic:
     """Diameter and ovality (circular), width and height (rectangular), gradient and
     clearance, run by run."""
@@ -71,7 +71,7 @@ def read_geometry_history(
 
 @router.get("/segments/{segment_id}/reference-history", response_model=ReferenceChangesPublic)
 def reference_history(
-    session: SessionDep, _: OperatorUser, segment_id: int, skip: Skip = 0, limit: Limit = 100
+    session: SessionDep, _: OperatorUser, segment_id: Id, skip: Skip = 0, limit: Limit = 100
 ) -> ReferenceChangesPublic:
     """Every reference the segment had, newest first, with who chose it and why."""
     get_or_404(session, Segment, segment_id)
@@ -90,7 +90,7 @@ def reference_history(
     "/segments/{segment_id}/rebaseline", response_model=ReferenceChangePublic, status_code=201
 )
 def accept_as_reference(
-    session: SessionDep, token: AdminUser, segment_id: int, data: RebaselineCreate
+    session: SessionDep, token: AdminUser, segment_id: Id, data: RebaselineCreate
 ) -> ReferenceChangePublic:
     """Accept a finished comparison's scan as the new reference (after maintenance, say);
     the old reference and the reason stay on record."""

@@ -359,7 +359,12 @@ def read_run(ctx: ContextDep, runs: RunsDep, token: CurrentUser, run_id: RunId) 
         state = None
     own = state is not None and state.get("token_id") == token.id
     if not allows(token.role, ("operator",)) and not own:
-        raise ServiceError(403, "a mover token reads only the runs it streamed")
+        raise ServiceError(
+            403,
+            f"this needs the operator or admin role, or the run's own mover token; "
+            f"the token is {token.role} and did not stream this run",
+            problem="wrong-role",
+        )
     if state is None:
         raise ServiceError(404, f"run {run_id!r} does not exist")
     return run_summary(ctx, state, run_id in runs.connected)
