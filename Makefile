@@ -27,7 +27,7 @@ format: venv
 	$(BIN)/ruff check --fix $(LINT_DIRS)
 
 test: venv-browser lint
-	$(BIN)/pytest -q -rs
+	$(BIN)/pytest -q -rs --durations=25
 
 bench: venv
 	$(PY) -m benchmarks.run

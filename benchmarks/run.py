@@ -24,7 +24,18 @@ from typing import Any
 
 from benchmarks.evaluate import core_fingerprint, markdown_table
 
-MODULES = ("simulate", "io", "real", "accuracy", "speed", "service")
+MODULES = (
+    "simulate",
+    "io",
+    "real",
+    "validation",
+    "accuracy",
+    "families",
+    "speed",
+    "service",
+    "stream",
+    "alarms",
+)
 """Cheap ones first, so a failure late in a long run still leaves their results."""
 OUT_DIR = Path(__file__).resolve().parent / "out"
 
