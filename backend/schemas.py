@@ -31,8 +31,11 @@ SectionShape = Literal["circular", "rectangular", "unknown"]
 
 # --- the bounds of every value a client sends -------------------------------------------
 
-MAX_ID = 2**63 - 1
-"""Ids are the database's 64-bit integers: anything above is refused before it reaches it."""
+MAX_ID = 2**31 - 1
+"""Ids are the tables' INTEGER keys (32 bits in PostgreSQL): anything above is refused before it
+reaches the database, whose driver would fail on it."""
+MAX_SKIP = 2**63 - 1
+"""OFFSET is a 64-bit integer in both databases."""
 MAX_CHAINAGE_M = 1.0e7
 """10,000 km: beyond any tube, and small enough that lengths stay finite and exact to 1 mm."""
 MIN_THRESHOLD_M, MAX_THRESHOLD_M = 0.005, 0.5

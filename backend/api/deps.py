@@ -15,7 +15,7 @@ from backend.core.context import ServiceContext
 from backend.core.errors import ServiceError
 from backend.core.security import VerifiedTicket, allows, authenticate, verify_ticket
 from backend.models import ApiToken
-from backend.schemas import MAX_ID
+from backend.schemas import MAX_ID, MAX_SKIP
 from backend.services.stream import RunRegistry
 from tubewatch.io.viewer import TICKET_HEADER
 from tubewatch.scan.protocol import RUN_ID_PATTERN
@@ -139,7 +139,7 @@ def get_ticket(
 TicketDep = Annotated[VerifiedTicket, Depends(get_ticket)]
 
 
-Skip = Annotated[int, Query(ge=0, le=MAX_ID, description="rows to skip")]
+Skip = Annotated[int, Query(ge=0, le=MAX_SKIP, description="rows to skip")]
 Limit = Annotated[int, Query(ge=1, le=1000, description="rows to return")]
 Id = Annotated[int, Path(ge=1, le=MAX_ID, description="a row's id")]
 """Every ``{..._id}`` of a path: within the database's 64-bit range, so 2^63 is 422, not 500."""

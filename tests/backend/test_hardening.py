@@ -24,7 +24,7 @@ from backend.api.app import create_app
 from backend.core.context import ServiceContext
 from backend.core.storage import Storage
 from backend.models import Artefact, Comparison, Scan, Segment, Tube
-from backend.schemas import MAX_ID
+from backend.schemas import MAX_ID, MAX_SKIP
 from tests.backend.scenes import tube_scan
 from tests.backend.stack import Stack, auth, cloud_bytes, free_port, make_segment, upload
 from tubewatch.scan.protocol import (
@@ -35,7 +35,7 @@ from tubewatch.scan.protocol import (
     encode_run_header,
 )
 
-BIG = MAX_ID + 1  # 2^63
+BIG = MAX_SKIP + 1  # 2^63: beyond any id and any skip
 SMALL = cloud_bytes(tube_scan(seed=31, length_m=0.6))
 OTHER = cloud_bytes(tube_scan(seed=32, length_m=0.6))
 PROBLEM = "application/problem+json"
@@ -113,6 +113,10 @@ def test_1_ids_and_skips_beyond_64_bits_are_422_not_500(
     problem(r, 422)
     r = client.get(f"/api/v1/alarms?segment_id={BIG}", headers=admin)
     problem(r, 422)
+    # The keys are 32-bit INTEGERs in PostgreSQL: the bound is theirs, not 64 bits.
+    problem(client.get(f"/api/v1/segments/{MAX_ID + 1}", headers=admin), 422, "validation")
+    problem(client.get(f"/api/v1/segments/{MAX_ID}", headers=admin), 404)
+    problem(client.delete(f"/api/v1/tokens/{MAX_ID + 1}", headers=admin), 422, "validation")
 
 
 # 2 ---------------------------------------------------------------------------------------

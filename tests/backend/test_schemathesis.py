@@ -5,6 +5,9 @@ answer is a 5xx; every answer's status and content type are ones the schema docu
 are ``application/problem+json``, documented on every route); 2xx JSON answers match their
 schema. The sample is bounded (``TW_SCHEMATHESIS_EXAMPLES`` per operation, 12 by default) so
 CI stays fast; raise it for a longer probe.
+
+The probe runs on a stack of its own: its generated requests revoke tokens, replace references
+and trip the failed-authentication throttle, which must not leak into the other tests' world.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from typing import Any
 import pytest
 import schemathesis
 from fastapi.testclient import TestClient
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import (
     content_type_conformance,
@@ -25,7 +28,8 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
-from tests.backend.stack import Stack, auth
+from backend.api.app import create_app
+from tests.backend.stack import MODES, Stack, auth, make_stack
 
 EXAMPLES = int(os.environ.get("TW_SCHEMATHESIS_EXAMPLES", "12"))
 CHECKS = [
@@ -36,8 +40,23 @@ CHECKS = [
 ]
 
 
+@pytest.fixture(scope="module", params=MODES)
+def stack(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[Stack]:
+    """This module's own stack (overrides the session's): see the module docstring."""
+    with make_stack(request.param, tmp_path_factory.mktemp(f"fuzz-{request.param}")) as s:
+        yield s
+
+
 @pytest.fixture(scope="module")
-def api(client: TestClient, tokens: dict[str, str], stack: Stack) -> Iterator[Any]:
+def client(stack: Stack) -> Iterator[TestClient]:
+    with TestClient(create_app(stack.settings)) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def api(client: TestClient, stack: Stack) -> Iterator[Any]:
     """The schema of the running app (its lifespan is the ``client``'s)."""
     yield schemathesis.openapi.from_asgi("/openapi.json", client.app)
 
@@ -67,6 +86,9 @@ def test_no_operation_fails_or_leaves_its_contract(
             deadline=None,
             derandomize=True,
             database=None,
+            # No shrinking: a failing case is reported as generated. Shrinking one replays it
+            # hundreds of times through the whole stack (minutes per failure on PostgreSQL).
+            phases=[Phase.explicit, Phase.generate],
             suppress_health_check=list(HealthCheck),
         )
         def probe(case: Any) -> None:
