@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 
 LINT_DIRS := $(wildcard tubewatch apps backend worker frontend tests benchmarks migrations)
 
-.PHONY: venv venv-browser demo test lint format bench fuzz load clean
+.PHONY: venv venv-browser demo test lint format bench fuzz load lock clean
 
 venv:
 	@bash scripts/bootstrap.sh
@@ -40,6 +40,10 @@ fuzz: venv
 # 50 concurrent 25 MB uploads and 5 movers streaming, on both deployments (loopback only).
 load: venv
 	$(PY) -m tests.load.run_load
+
+# requirements.lock: the server's pinned versions, for the Dockerfile (after a pyproject change).
+lock:
+	bash scripts/lock.sh
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

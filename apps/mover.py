@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib.util
 import math
 import os
 import random
@@ -663,6 +664,14 @@ def main_mover(args: MoverOptions | Sequence[str] | Mapping[str, Any] | Any) -> 
         options = _options(args)
     except ValueError as err:
         print(f"mover: bad options: {err}", file=sys.stderr)
+        return Exit.USAGE
+    if options.simulate and importlib.util.find_spec("open3d") is None:
+        # tubewatch[mover] streams bags; the simulator casts its rays with Open3D.
+        print(
+            "mover: --simulate needs Open3D, which tubewatch[mover] leaves out: "
+            "pip install 'tubewatch[mover,core]' (or stream a bag with --rosbag)",
+            file=sys.stderr,
+        )
         return Exit.USAGE
     stream_options: dict[str, Any] = {
         "speed_factor": options.speed,

@@ -16,12 +16,14 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy.orm import Session, sessionmaker
 
+import migrations
 from backend.core.errors import not_found
 from backend.core.settings import Settings
 
 T = TypeVar("T")
 
-ROOT = Path(__file__).resolve().parents[2]
+MIGRATIONS_DIR = Path(migrations.__file__).resolve().parent
+"""The migrations as installed: beside the package in a checkout, in site-packages from a wheel."""
 
 
 class UnmigratedDatabaseError(RuntimeError):
@@ -68,11 +70,13 @@ def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
 
 
 def alembic_config(settings: Settings) -> Config:
-    """The Alembic config of alembic.ini, pointed at this deployment's database."""
-    config = Config(str(ROOT / "alembic.ini"))
-    config.set_main_option("script_location", str(ROOT / "migrations"))
+    """Alembic's config built in code (no alembic.ini needed), pointed at this deployment's
+    database and at the migrations package wherever it is installed."""
+    config = Config()
+    config.set_main_option("script_location", str(MIGRATIONS_DIR))
+    config.set_main_option("path_separator", "os")
     config.attributes["sqlalchemy_url"] = settings.sqlalchemy_url
-    # Called from the service: keep its logging as it is (alembic.ini would reset it).
+    # Called from the service: keep its logging as it is.
     config.attributes["skip_logging"] = True
     return config
 

@@ -171,5 +171,6 @@ def test_each_role_gets_exactly_the_operations_the_table_gives_it(
             else:
                 assert r.status_code == 403, (role, method, path, r.status_code, r.text[:300])
                 body = r.json()
-                assert body["type"] == "urn:tubewatch:problem:wrong-role", (role, method, path, body)
+                wrong_role = "urn:tubewatch:problem:wrong-role"
+                assert body["type"] == wrong_role, (role, method, path, body)
                 assert f"the token is {role}" in body["detail"]

@@ -69,10 +69,14 @@ def test_compose_structure_health_checks_prestart_and_volumes() -> None:
         cmd = services[name]["command"]
         module = cmd[cmd.index("-m") + 1]
         assert importlib.util.find_spec(module) is not None, module
-    for line in (ROOT / "Dockerfile").read_text().splitlines():
-        if line.startswith("COPY "):
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    for line in dockerfile.splitlines():
+        if line.startswith("COPY ") and "--from=" not in line:
             for source in line.split()[1:-1]:
                 assert (ROOT / source).exists(), source
+    # The image installs the pinned versions and the wheel, then runs outside the source tree.
+    assert "-r /tmp/requirements.lock" in dockerfile and "/wheels/*.whl" in dockerfile
+    assert "WORKDIR /srv/tubewatch" in dockerfile.split("FROM python:3.11-slim\n")[-1]
     # Interpolations are well formed, and the password has no default.
     for var in re.findall(r"\$\{([^}]*)\}", text):
         assert re.fullmatch(r"[A-Z_]+(:?[-?][^}]*)?", var), var

@@ -1,0 +1,1 @@
+"""The revisions, one chain for SQLite and PostgreSQL (Alembic skips this file)."""
