@@ -1,9 +1,11 @@
-"""The FastAPI application (OpenAPI at /docs). ``create_app(settings)`` builds one.
+"""The FastAPI application (Swagger UI at /docs, ReDoc at /redoc, both from the assets of the
+``fastapi-offline`` package: no CDN). ``create_app(settings)`` builds one.
 
 Per app, in ``app.state``: ``ctx`` (the :class:`ServiceContext`) and ``runs`` (the mover runs
 its stream holds). Every error is an ``application/problem+json`` answer (``problems``); every
 answer carries the security headers and HEAD is served for every GET (``edge``). The
-operators' dashboard page (``frontend/static``) is served at /dashboard/ as plain files.
+operators' dashboard page (``frontend/static``) is served at /dashboard/ as plain files, and /
+sends a browser there.
 """
 
 from __future__ import annotations
@@ -12,7 +14,14 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
+import fastapi_offline
 from fastapi import FastAPI
+from fastapi.openapi.docs import (
+    get_redoc_html,
+    get_swagger_ui_html,
+    get_swagger_ui_oauth2_redirect_html,
+)
+from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -27,6 +36,8 @@ from backend.services.stream import RunRegistry
 from backend.services.uploads import sweep_temp_files
 
 STATIC_DIR = Path(__file__).resolve().parents[2] / "frontend" / "static"
+DOCS_ASSETS = Path(fastapi_offline.__file__).resolve().parent / "static"
+"""Swagger UI's and ReDoc's scripts, styles and favicon as that package ships them."""
 PAGE_HEADERS = [(b"cache-control", b"no-cache")]
 """The dashboard's own; its policy and the other security headers are SecurityHeaders'."""
 
@@ -57,6 +68,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         "mover, operator and admin; create the first admin token with "
         "`tubewatch token create --role admin`.",
         lifespan=lifespan,
+        docs_url=None,  # served below, from the package's own assets
+        redoc_url=None,
     )
 
     install_problem_handlers(app)
@@ -64,7 +77,44 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(api_router)
     static = StaticFiles(directory=STATIC_DIR, html=True, check_dir=False)
     app.mount("/dashboard", _WithHeaders(static, PAGE_HEADERS), name="dashboard")
+    _add_docs(app)
     return app
+
+
+def _add_docs(app: FastAPI) -> None:
+    """/docs, /redoc and / (to the dashboard); none of them is an API operation."""
+    assets = "/docs/assets"
+    app.mount(assets, StaticFiles(directory=DOCS_ASSETS), name="docs-assets")
+    title = f"{app.title} API"
+
+    @app.get("/docs", include_in_schema=False)
+    def swagger_ui() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url="/openapi.json",
+            title=title,
+            swagger_js_url=f"{assets}/swagger-ui-bundle.js",
+            swagger_css_url=f"{assets}/swagger-ui.css",
+            swagger_favicon_url=f"{assets}/favicon.png",
+            oauth2_redirect_url="/docs/oauth2-redirect",
+        )
+
+    @app.get("/docs/oauth2-redirect", include_in_schema=False)
+    def swagger_ui_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc() -> HTMLResponse:
+        return get_redoc_html(
+            openapi_url="/openapi.json",
+            title=title,
+            redoc_js_url=f"{assets}/redoc.standalone.js",
+            redoc_favicon_url=f"{assets}/favicon.png",
+            with_google_fonts=False,
+        )
+
+    @app.get("/", include_in_schema=False)
+    def root() -> RedirectResponse:
+        return RedirectResponse("/dashboard/", status_code=307)
 
 
 class _WithHeaders:

@@ -127,8 +127,13 @@ PAGE_CSP = (
     b"default-src 'self'; img-src 'self' data: blob:; frame-src http: https:; "
     b"object-src 'none'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
 )
-DOCS_CSP = b"frame-ancestors 'none'; object-src 'none'; base-uri 'none'"
-"""The docs pages load Swagger UI's scripts and styles: only framing and plugins are refused."""
+DOCS_CSP = (
+    b"default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
+    b"img-src 'self' data:; worker-src 'self' blob:; object-src 'none'; base-uri 'none'; "
+    b"frame-ancestors 'none'"
+)
+"""The docs pages load Swagger UI and ReDoc from this server only (their pages start them with
+an inline script; ReDoc runs a worker from a blob); framing and plugins are refused."""
 COMMON_HEADERS = [
     (b"x-content-type-options", b"nosniff"),
     (b"x-frame-options", b"DENY"),
