@@ -34,4 +34,4 @@ WORKDIR /srv/tubewatch
 VOLUME ["/data"]
 EXPOSE 8000 8080
 
-CMD ["tubewatch", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "0", "--no-migrate"]
+CMD ["tubewatch", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "0", "--no-viewer", "--no-migrate"]

@@ -1,7 +1,9 @@
-# TubeWatch, distributed: PostgreSQL, Redis, a prestart migration, the API and the workers,
-# all sharing one data volume for scans and artefacts.
+# TubeWatch, distributed: PostgreSQL, Redis, a prestart migration, the API, the workers and the
+# 3D viewer, the API and workers sharing one data volume for scans and artefacts.
 #
 #   POSTGRES_PASSWORD=... docker compose up --build --scale worker=2
+#   dashboard http://localhost:8000/ (TUBEWATCH_PUBLIC_URL), viewer http://localhost:8080
+#   (TUBEWATCH_VIEWER_URL: where the viewer links handed to browsers point)
 #   docker compose exec api python -m backend.cli token create --role admin
 #
 # There is no default password: compose refuses to start without POSTGRES_PASSWORD, and the
@@ -15,6 +17,8 @@ x-service-env: &service-env
   REDIS_URL: redis://redis:6379/0
   TUBEWATCH_DATA_DIR: /data
   TUBEWATCH_MAX_UPLOAD_BYTES: ${TUBEWATCH_MAX_UPLOAD_BYTES:-536870912}
+  TUBEWATCH_PUBLIC_URL: ${TUBEWATCH_PUBLIC_URL:-http://localhost:8000}
+  TUBEWATCH_VIEWER_URL: ${TUBEWATCH_VIEWER_URL:-http://localhost:8080}
 
 x-app: &app
   build:
@@ -65,7 +69,7 @@ services:
   api:
     <<: *app
     command: ["python", "-m", "backend.cli", "serve", "--host", "0.0.0.0", "--port", "8000",
-              "--workers", "0", "--no-migrate"]
+              "--workers", "0", "--no-viewer", "--no-migrate"]
     ports:
       - "${TUBEWATCH_PORT:-8000}:8000"
     depends_on:
@@ -76,6 +80,28 @@ services:
     healthcheck:
       test: ["CMD", "python", "-c",
              "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/api/v1/health', timeout=4).status != 200)"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      start_period: 20s
+
+  viewer:
+    <<: *app
+    # Reads comparisons from the API over HTTP only (no database, no data volume); the
+    # dashboard at TUBEWATCH_PUBLIC_URL may frame it.
+    command: ["python", "-m", "frontend.viewer", "--api", "http://api:8000", "--host", "0.0.0.0",
+              "--port", "8080"]
+    environment:
+      TUBEWATCH_PUBLIC_URL: ${TUBEWATCH_PUBLIC_URL:-http://localhost:8000}
+    volumes: []
+    ports:
+      - "${TUBEWATCH_VIEWER_PORT:-8080}:8080"
+    depends_on:
+      api:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c",
+             "import socket; socket.create_connection(('127.0.0.1', 8080), timeout=4).close()"]
       interval: 10s
       timeout: 5s
       retries: 6

@@ -108,6 +108,7 @@ def run_demo(
     env["TUBEWATCH_DATA_DIR"] = str(data_dir)
     log = data_dir / "serve.log"
     cmd = [sys.executable, "-m", "backend.cli", "serve", "--host", host, "--port", str(port)]
+    cmd += ["--no-viewer"]  # the demo starts its own, below
     cmd += ["--data-dir", str(data_dir), "--workers", "1", "--migrate"]
     with log.open("ab") as out:
         process = subprocess.Popen(

@@ -82,14 +82,7 @@ def worker_command(concurrency: int, hostname: str | None = None) -> list[str]:
 def start_worker(
     concurrency: int, hostname: str | None = None, log_path: Path | None = None
 ) -> subprocess.Popen[bytes]:
-    out = log_path.open("ab") if log_path else None
-    return subprocess.Popen(
-        worker_command(concurrency, hostname),
-        env=os.environ.copy(),
-        stdout=out,
-        stderr=subprocess.STDOUT if out else None,
-        preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
-    )
+    return start_process(worker_command(concurrency, hostname), log_path)
 
 
 def stop_process(process: subprocess.Popen[bytes], timeout_s: float = 30.0) -> None:
@@ -104,15 +97,32 @@ def stop_process(process: subprocess.Popen[bytes], timeout_s: float = 30.0) -> N
         process.wait()
 
 
-class WorkerKeeper:
-    """Runs the worker subprocess beside the API and restarts it if it dies."""
+def viewer_command(api_url: str, host: str, port: int) -> list[str]:
+    """The command line of the viewer process (``tubewatch viewer``, run as a module)."""
+    return [sys.executable, "-m", "frontend.viewer", "--api", api_url]  + [
+        "--host", host, "--port", str(port),
+    ]  # fmt: skip
 
-    def __init__(self, concurrency: int, log_path: Path | None) -> None:
-        self.concurrency, self.log_path = concurrency, log_path
-        self.hostname = f"tw-{uuid.uuid4().hex[:8]}@%h"
-        self.process = start_worker(concurrency, self.hostname, log_path)
+
+def start_process(cmd: list[str], log_path: Path | None = None) -> subprocess.Popen[bytes]:
+    out = log_path.open("ab") if log_path else None
+    return subprocess.Popen(
+        cmd,
+        env=os.environ.copy(),
+        stdout=out,
+        stderr=subprocess.STDOUT if out else None,
+        preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+    )
+
+
+class ProcessKeeper:
+    """Runs a subprocess (the worker, the viewer) beside the API and restarts it if it dies."""
+
+    def __init__(self, name: str, cmd: list[str], log_path: Path | None) -> None:
+        self.name, self.cmd, self.log_path = name, cmd, log_path
+        self.process = start_process(cmd, log_path)
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._watch, name="worker-keeper", daemon=True)
+        self._thread = threading.Thread(target=self._watch, name=f"{name}-keeper", daemon=True)
         self._thread.start()
 
     def _watch(self) -> None:
@@ -121,16 +131,25 @@ class WorkerKeeper:
             code = self.process.poll()
             if code is None:
                 continue
-            print(f"tubewatch: the worker exited ({code}); restarting in {delay:.0f} s", flush=True)
+            print(f"tubewatch: the {self.name} exited ({code}); restarting in {delay:.0f} s")
             if self._stop.wait(delay):
                 return
             delay = min(delay * 2, 60.0)
-            self.process = start_worker(self.concurrency, self.hostname, self.log_path)
+            self.process = start_process(self.cmd, self.log_path)
 
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5)
         stop_process(self.process)
+
+
+class WorkerKeeper(ProcessKeeper):
+    """The worker beside the API, under one hostname across restarts."""
+
+    def __init__(self, concurrency: int, log_path: Path | None) -> None:
+        self.concurrency = concurrency
+        self.hostname = f"tw-{uuid.uuid4().hex[:8]}@%h"
+        super().__init__("worker", worker_command(concurrency, self.hostname), log_path)
 
 
 # --- commands ---------------------------------------------------------------------------
@@ -142,16 +161,25 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from backend.api.app import create_app
 
     settings = _settings(args)
+    if args.viewer_port is not None:
+        # Links point at the viewer this command starts (unless TUBEWATCH_VIEWER_URL says).
+        os.environ["TUBEWATCH_VIEWER_PORT"] = str(args.viewer_port)
+        settings = settings.model_copy(update={"viewer_port": args.viewer_port})
     code = _check_or_migrate(settings, args.migrate)
     if code:
         return code
-    keeper = None
+    keepers: list[ProcessKeeper] = []
     if args.workers > 0:
         log_path = settings.data_path / "worker.log" if settings.embedded else None
-        keeper = WorkerKeeper(args.workers, log_path)
-    url = f"http://{args.host}:{args.port}"
-    print(f"TubeWatch API on {url} (OpenAPI: {url}/docs)", flush=True)
-    print(f"  {_describe(settings)}; {args.workers} worker process(es)", flush=True)
+        keepers.append(WorkerKeeper(args.workers, log_path))
+    local_host = "127.0.0.1" if args.host in ("0.0.0.0", "::", "") else args.host
+    local = f"http://{local_host}:{args.port}"
+    if args.viewer:
+        # The viewer reads the API over loopback; who may frame it: TUBEWATCH_PUBLIC_URL.
+        cmd = viewer_command(local, args.host, settings.viewer_port)
+        keepers.append(ProcessKeeper("viewer", cmd, None))
+    for line in serve_banner(settings, local, args.workers, args.viewer):
+        print(line, flush=True)
     # uvicorn shuts down on SIGTERM / SIGINT, then raises the signal again for the handler
     # that was there before it: make that one end this function cleanly, worker included.
     previous = {sig: signal.signal(sig, _stop_serving) for sig in (signal.SIGTERM, signal.SIGINT)}
@@ -160,11 +188,28 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except _StopServingError:
         pass
     finally:
-        if keeper is not None:
+        for keeper in reversed(keepers):
             keeper.stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return 0
+
+
+def serve_banner(settings: Settings, url: str, workers: int, viewer: bool) -> list[str]:
+    """What ``tubewatch serve`` prints first: where a person goes for each part."""
+    viewer_line = (
+        f"{settings.viewer_base_url}/view/<ticket> (opened from the dashboard)"
+        if viewer
+        else f"not started here (--no-viewer); links point to {settings.viewer_base_url}"
+    )
+    return [
+        f"TubeWatch API on {url}",
+        f"  dashboard  {url}/dashboard/",
+        f"  API        {url}/api/v1 (bearer tokens: tubewatch token create)",
+        f"  docs       {url}/docs (Swagger UI), {url}/redoc (ReDoc), {url}/openapi.json",
+        f"  viewer     {viewer_line}",
+        f"  {_describe(settings)}; {workers} worker process(es)",
+    ]
 
 
 class _StopServingError(Exception):
@@ -243,6 +288,18 @@ def build_parser() -> argparse.ArgumentParser:
     data_dir(serve)
     serve.add_argument(
         "--workers", type=int, default=1, help="concurrent comparisons of the worker (0: none)"
+    )
+    serve.add_argument(
+        "--viewer",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="start the 3D viewer beside the API (--no-viewer: run it elsewhere)",
+    )
+    serve.add_argument(
+        "--viewer-port",
+        type=int,
+        default=None,
+        help="the viewer's port (default TUBEWATCH_VIEWER_PORT or 8080)",
     )
     serve.add_argument(
         "--migrate",

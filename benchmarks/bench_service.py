@@ -68,7 +68,7 @@ class _Deployment:
         self.port = _free_port()
         self.base = f"http://127.0.0.1:{self.port}"
         self.api = subprocess.Popen(
-            [sys.executable, "-m", "backend.cli", "serve", "--port", str(self.port)]
+            [sys.executable, "-m", "backend.cli", "serve", "--port", str(self.port), "--no-viewer"]
             + ["--workers", "0", "--no-migrate"],
             env=self.env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip

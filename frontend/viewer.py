@@ -319,8 +319,8 @@ def _async_check(api_url: str) -> Any:
     return check
 
 
-async def _serve(app: ViewerApp, api_url: str, host: str, port: int) -> None:
-    gate = Gate(_async_check(api_url), app.port, host, port, origin_of(api_url))
+async def _serve(app: ViewerApp, api_url: str, host: str, port: int, dashboard_origin: str) -> None:
+    gate = Gate(_async_check(api_url), app.port, host, port, dashboard_origin)
     await gate.start()
     print(
         f"TubeWatch viewer on http://{host}:{gate.port}/view/<ticket> (links come from the "
@@ -348,6 +348,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8080)
     parser.add_argument(
+        "--dashboard-origin",
+        default=os.environ.get("TUBEWATCH_PUBLIC_URL"),
+        help="the origin whose dashboard may frame the viewer (default: TUBEWATCH_PUBLIC_URL, "
+        "else the --api URL's)",
+    )
+    parser.add_argument(
         "--overview-points",
         type=int,
         default=DEFAULT_OVERVIEW_POINTS,
@@ -358,7 +364,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     api = ViewerApi(args.api)
     app = ViewerApp(api, args.overview_points)
     try:
-        asyncio.run(_serve(app, args.api, args.host, args.port))
+        origin = origin_of(args.dashboard_origin or args.api)
+        asyncio.run(_serve(app, args.api, args.host, args.port, origin))
     finally:
         app.stop()
         api.close()

@@ -105,6 +105,9 @@ class Settings(BaseSettings):
     webhook_dispatch_lease_s: float = 60.0
     """A message sent to the queue but not attempted within this is sent again."""
 
+    viewer_port: int = Field(default=8080, ge=1, le=65535)
+    """The port ``tubewatch serve`` starts the viewer on, and viewer links' port when
+    ``viewer_url`` is unset."""
     viewer_url: str | None = None
     """Public base URL of ``tubewatch viewer``; default: ``public_url``'s host, port 8080
     (never the Host header of a request)."""
@@ -167,13 +170,14 @@ class Settings(BaseSettings):
 
     @property
     def viewer_base_url(self) -> str:
-        """Where viewer links point: ``viewer_url``, else ``public_url``'s host on port 8080."""
+        """Where viewer links point: ``viewer_url``, else ``public_url``'s host on
+        ``viewer_port`` (8080)."""
         if self.viewer_url:
             return self.viewer_url.rstrip("/")
         public = urlsplit(self.public_url)
         host = public.hostname or "localhost"
         host = f"[{host}]" if ":" in host else host
-        return f"{public.scheme or 'http'}://{host}:8080"
+        return f"{public.scheme or 'http'}://{host}:{self.viewer_port}"
 
 
 @lru_cache

@@ -47,8 +47,8 @@ def test_compose_structure_health_checks_prestart_and_volumes() -> None:
     text = COMPOSE.read_text()
     spec = yaml.safe_load(text)
     services = spec["services"]
-    assert {"api", "worker", "postgres", "redis", "prestart"} <= set(services)
-    for name in ("api", "worker", "postgres", "redis"):
+    assert {"api", "worker", "viewer", "postgres", "redis", "prestart"} <= set(services)
+    for name in ("api", "worker", "viewer", "postgres", "redis"):
         check = services[name]["healthcheck"]["test"]
         assert check and check[0] in ("CMD", "CMD-SHELL"), name
     # Migrations run once, before the API and the workers.
@@ -65,7 +65,24 @@ def test_compose_structure_health_checks_prestart_and_volumes() -> None:
     assert set(spec["volumes"]) >= {"tubewatch-data", "postgres-data", "redis-data"}
     # Every image built here comes from the Dockerfile beside it; commands name real modules.
     assert (ROOT / services["api"]["build"]["dockerfile"]).is_file()
-    for name in ("api", "worker", "prestart"):
+    # The viewer: beside the API (which does not start its own), reading it over HTTP, at the
+    # public URL that viewer links name; the dashboard's origin may frame it.
+    viewer = services["viewer"]
+    assert viewer["depends_on"]["api"]["condition"] == "service_healthy"
+    cmd = viewer["command"]
+    assert (
+        cmd[cmd.index("--api") + 1] == "http://api:8000"
+        and "--no-viewer" in services["api"]["command"]
+    )
+    port = cmd[cmd.index("--port") + 1]
+    assert any(p.endswith(f":{port}") for p in viewer["ports"])
+    assert services["api"]["environment"]["TUBEWATCH_VIEWER_URL"].endswith(":8080}")
+    assert (
+        viewer["environment"]["TUBEWATCH_PUBLIC_URL"]
+        == services["api"]["environment"]["TUBEWATCH_PUBLIC_URL"]
+    )
+    assert not viewer["volumes"] and "DATABASE_URL" not in viewer["environment"]
+    for name in ("api", "worker", "prestart", "viewer"):
         cmd = services[name]["command"]
         module = cmd[cmd.index("-m") + 1]
         assert importlib.util.find_spec(module) is not None, module

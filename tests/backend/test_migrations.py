@@ -99,7 +99,8 @@ def test_a_later_migration_can_chain_after_the_service_tables() -> None:
 def test_serve_refuses_an_unmigrated_postgresql_database(tmp_path: Path) -> None:
     with make_stack("postgres", tmp_path, migrated=False) as stack:
         out = subprocess.run(
-            [sys.executable, "-m", "backend.cli", "serve", "--port", "0", "--workers", "0"],
+            [sys.executable, "-m", "backend.cli", "serve", "--port", "0", "--workers", "0",
+             "--no-viewer"],
             env=stack.env, cwd=ROOT, capture_output=True, text=True, timeout=120,
         )  # fmt: skip
         assert out.returncode == 2, (out.stdout, out.stderr)

@@ -69,7 +69,7 @@ class Served:
     def __init__(self, stack: Stack, port: int) -> None:
         self.base = f"http://127.0.0.1:{port}"
         self.log = stack.data_dir / "serve.log"
-        cmd = [sys.executable, "-m", "backend.cli", "serve", "--port", str(port)]
+        cmd = [sys.executable, "-m", "backend.cli", "serve", "--port", str(port), "--no-viewer"]
         cmd += ["--data-dir", str(stack.data_dir), "--workers", "1"]
         with self.log.open("ab") as out:
             self.process = subprocess.Popen(

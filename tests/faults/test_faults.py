@@ -59,7 +59,7 @@ class Api:
         self.base = f"http://127.0.0.1:{self.port}"
         self.log = stack.data_dir.parent / f"api-{self.port}.log"
         cmd = [sys.executable, "-m", "backend.cli", "serve", "--port", str(self.port)]
-        cmd += ["--data-dir", str(stack.data_dir), "--workers", "0", "--migrate"]
+        cmd += ["--no-viewer", "--data-dir", str(stack.data_dir), "--workers", "0", "--migrate"]
         with self.log.open("ab") as out:
             self.process = subprocess.Popen(
                 cmd,

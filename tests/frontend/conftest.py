@@ -1,7 +1,7 @@
 """A served stack for the dashboard and viewer tests, and Debian's Chromium driven by Playwright.
 
 ``served``: the embedded stack of tests/backend (SQLite + local broker in a temp data dir) run
-as real processes: ``tubewatch serve`` (API + a Celery worker) and ``tubewatch viewer``, with
+as real processes: ``tubewatch serve`` (API, a Celery worker and the viewer it starts), with
 the demo's simulated corridor (1.9 million points per scan, so the viewer's 2M-point case)
 uploaded by a mover and compared by the worker. Nothing is faked.
 """
@@ -133,22 +133,17 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
         tokens = {role: stack.token(role) for role in ("mover", "operator", "admin")}
         processes: list[Process] = []
         try:
+            # As a user starts it: `tubewatch serve` runs the API, a worker and the viewer.
             server = _start(
                 [sys.executable, "-m", "backend.cli", "serve", "--port", str(port)]
-                + ["--data-dir", str(stack.data_dir), "--workers", "1"],
+                + ["--data-dir", str(stack.data_dir), "--workers", "1"]
+                + ["--viewer-port", str(viewer_port)],
                 env,
                 tmp / "serve.log",
             )
             processes.append(server)
-            viewer = _start(
-                [sys.executable, "-m", "apps.cli", "viewer", "--api", base]
-                + ["--port", str(viewer_port)],
-                env,
-                tmp / "viewer.log",
-            )
-            processes.append(viewer)
             _wait_healthy(base, server)
-            internal = _wait_viewer(viewer)
+            internal = _wait_viewer(server)
             reference, comparison = _demo_pair(tmp / "pair")
             with httpx.Client(base_url=base, timeout=300.0) as http:
                 a = auth(tokens["admin"])

@@ -63,7 +63,7 @@ def test_the_websocket_needs_a_valid_link(served: Served) -> None:
 
 def test_an_admitted_browser_cannot_get_a_share_link(served: Served) -> None:
     ws = served.viewer_base.replace("http://", "ws://")
-    log = served.processes[1].log
+    log = served.processes[0].log  # serve's, where the viewer it started writes
     before = log.read_text(errors="replace").count("refused a share-link request")
 
     async def ask() -> list[bytes]:
