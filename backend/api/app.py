@@ -21,7 +21,7 @@ from fastapi.openapi.docs import (
     get_swagger_ui_html,
     get_swagger_ui_oauth2_redirect_html,
 )
-from fastapi.responses import HTMLResponse, RedirectResponse
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -32,6 +32,7 @@ from backend.api.routes import api_router
 from backend.core.context import ServiceContext
 from backend.core.db import ensure_migrated
 from backend.core.settings import Settings, get_settings
+from backend.services.metrics import ApiMetrics, RequestMetrics
 from backend.services.stream import RunRegistry
 from backend.services.uploads import sweep_temp_files
 
@@ -57,6 +58,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         sweep_temp_files(ctx.storage, settings.tmp_max_age_s)
         app.state.ctx = ctx
         app.state.runs = RunRegistry()
+        metrics.watch_comparisons(ctx)
         yield
         app.state.runs.close()
         ctx.close()
@@ -72,12 +74,23 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
 
+    metrics = ApiMetrics()
     install_problem_handlers(app)
     app.add_middleware(SecurityHeaders)
+    app.add_middleware(RequestMetrics, metrics=metrics)
     app.include_router(api_router)
     static = StaticFiles(directory=STATIC_DIR, html=True, check_dir=False)
     app.mount("/dashboard", _WithHeaders(static, PAGE_HEADERS), name="dashboard")
     _add_docs(app)
+
+    @app.get("/metrics", tags=["health"], response_class=Response)
+    def prometheus_metrics() -> Response:
+        """Prometheus text format: requests and latencies by route, comparisons by status and
+        their durations by stage. No token (scrape it from the plant network)."""
+        from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
     return app
 
 

@@ -22,6 +22,7 @@ PUBLIC, TICKET = "public", "ticket"
 
 ROLES: dict[str, str] = {
     "GET /api/v1/health": PUBLIC,
+    "GET /metrics": PUBLIC,
     "GET /api/v1/auth/me": ANY,
     "POST /api/v1/tokens": ADMIN,
     "GET /api/v1/tokens": ADMIN,

@@ -199,6 +199,23 @@ def test_serve_from_the_install_runs_a_comparison(installed: Installed, serving:
         f"{len(anomalies['data'])} anomalies "
         f"{sorted(a['kind'] for a in anomalies['data'])}"
     )
+    # /metrics after the comparison: its stages' durations, and the requests that led to it.
+    scrape = httpx.get(f"{serving.base}/metrics", timeout=10)
+    assert scrape.status_code == 200 and scrape.headers["content-type"].startswith("text/plain")
+    text = scrape.text
+    _say("GET /metrics after the comparison:\n" + "\n".join(
+        line for line in text.splitlines()
+        if line.startswith(("tubewatch_comparison", "tubewatch_http_requests_total"))
+    ))  # fmt: skip
+    assert 'tubewatch_comparisons{status="done"} 1.0' in text
+    stages = dict.fromkeys(job["timings_s"] or {})
+    assert stages, job
+    for stage in stages:
+        assert f'tubewatch_comparison_stage_seconds_count{{stage="{stage}"}} 1.0' in text, stage
+    route = "/api/v1/segments/{segment_id}/scans"
+    assert (
+        f'tubewatch_http_requests_total{{method="POST",route="{route}",status="201"}} 2.0' in text
+    )
     # The moved pillar is found where the simulator's truth puts it.
     (change,) = truth["changes"]
     box = change["aabb_after_m"]
