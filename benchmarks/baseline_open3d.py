@@ -7,12 +7,13 @@ Sec. 3.3 of the paper, step by step:
    for the coarse pose ("fpfh" variant); or the wheel encoder's prior, which for clouds local to
    the same chainage is the identity ("prior" variant);
 3. point-to-plane ICP on the downsampled models for the fine pose;
-4. at full resolution: reference normals (Open3D's estimate_normals), the nearest reference
-   point d of every comparison point s (KDTreeFlann, one query per point), the projection
-   distance |n . (s - d)| (Eq. 3, not squared, so it compares with a length), flagged above the
-   paper's 20 mm. Variant ``normals="voxel"``: d and n are the nearest 5 cm voxel centroid of the
-   reference and its normal instead. Why: at full resolution the 30 nearest neighbours of a point
-   lie on its own scan line once lines are a few cm apart, so the "normal" is the line's
+4. at full resolution: reference normals (Open3D's estimate_normals), the nearest reference point d
+   of every comparison point s (one batched exact query of Open3D's ``core.nns``; a Python loop of
+   KDTreeFlann queries, used before, took 4.2 s against 0.93 s on a 1.87M-point pair), the
+   projection distance |n . (s - d)| (Eq. 3, not squared, so it compares with a length), flagged
+   above the paper's 20 mm. Variant ``normals="voxel"``: d and n are the nearest 5 cm voxel centroid
+   of the reference and its normal instead. Why: at full resolution the 30 nearest neighbours of a
+   point lie on its own scan line once lines are a few cm apart, so the "normal" is the line's
    across direction (x), not the surface's; the voxel centroids span several lines;
 5. flagged points grouped into objects by DBSCAN; groups of at least 20 points are detections.
 
@@ -168,11 +169,7 @@ def compare_open3d(
     t = time.perf_counter()
     cmp_full.transform(T)
     cmp_xyz = np.asarray(cmp_full.points)
-    tree = o3d.geometry.KDTreeFlann(target)
-    nearest = np.empty(len(cmp_xyz), dtype=np.int64)
-    for i, p in enumerate(cmp_xyz):
-        _, idx, _ = tree.search_knn_vector_3d(p, 1)
-        nearest[i] = idx[0]
+    nearest = _nearest(ref_xyz, cmp_xyz)
     timings["nearest"] = time.perf_counter() - t
     t = time.perf_counter()
     e = np.abs(np.einsum("ij,ij->i", normals[nearest], cmp_xyz - ref_xyz[nearest]))
@@ -215,3 +212,13 @@ def compare_open3d(
         variant=variant,
         notes=notes,
     )
+
+
+def _nearest(targets: NDArray[np.float64], queries: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Index of each query's nearest target: one batched exact search (open3d.core.nns)."""
+    import open3d as o3d
+
+    index = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(targets))
+    index.knn_index()
+    idx, _ = index.knn_search(o3d.core.Tensor(queries), 1)
+    return idx.numpy()[:, 0].astype(np.int64)

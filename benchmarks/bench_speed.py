@@ -23,6 +23,7 @@ Run: ``python -m benchmarks.bench_speed [--quick] [--out results.json]``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -50,6 +51,7 @@ from benchmarks.evaluate import (
 )
 from tubewatch.compare.pipeline import PipelineParams, compare
 from tubewatch.io import read_point_cloud, write_point_cloud
+from tubewatch.scan.types import PointCloud
 from tubewatch.simulate import (
     Change,
     MoverParams,
@@ -113,6 +115,22 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kilobytes on Linux
 
 
+def _warm_up(method: str, ref: PointCloud, cmp: PointCloud) -> None:
+    """One untimed run on the pair's first 2 m, so imports, thread pools and caches are warm
+    for every method alike before the timed runs."""
+
+    def head(c: PointCloud) -> PointCloud:
+        keep = c.points[:, 0] < c.points[:, 0].min() + 2.0
+        return PointCloud(c.points[keep], origin=c.origin, viewpoint=c.viewpoint)
+
+    with contextlib.suppress(Exception):  # a method that cannot run on 2 m is timed cold
+        if method == "tubewatch":
+            compare(head(ref), head(cmp), PipelineParams())
+        else:
+            variant, bparams = BASELINES[method]
+            compare_open3d(head(ref).points, head(cmp).points, bparams, variant=variant)
+
+
 def worker(method: str, reference: Path, comparison: Path, repeats: int) -> dict[str, Any]:
     """Read the pair, run ``method`` ``repeats`` times; timings, peak RSS and the last outcome."""
     fingerprint = core_fingerprint()  # the sources this process has just imported
@@ -123,6 +141,7 @@ def worker(method: str, reference: Path, comparison: Path, repeats: int) -> dict
     T = np.eye(4)
     detections: list[dict[str, Any]] = []
     extra: dict[str, Any] = {}
+    _warm_up(method, ref, cmp)
     for _ in range(repeats):
         t0 = time.perf_counter()
         if method == "tubewatch":
@@ -390,7 +409,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     else:
         pairs = [
             time_pair("corridor", False, dict.fromkeys(METHODS, 3)),
-            time_pair("tube", False, {**dict.fromkeys(METHODS, 1), "tubewatch": 3}),
+            time_pair("tube", False, dict.fromkeys(METHODS, 2)),
         ]
     for p in pairs:
         p["loadavg"] = load
