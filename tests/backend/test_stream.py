@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
+import random
 import re
 import time
 import uuid
@@ -49,8 +51,11 @@ pytestmark = pytest.mark.slow
 SCENE = SceneParams(kind="corridor", length_m=13.0)  # pillar_10 at x = 6.5 m
 MOVER = MoverParams(speed_mps=1.0)
 MOVED = (Change(kind="move", target="pillar_10", displacement_m=(0.0, 0.1, 0.0)),)
-# Reference seed 3, comparison seed 4: the core finds this move in the files the offline
-# assembler and segmenter make of these runs; some other seed pairs (0/1, 7/8) it misses.
+# The runs' seeds are drawn afresh each time (printed; TW_STREAM_SEEDS="REF,CMP" repeats a
+# pair): the move must be found whatever the runs' line phases, not on a chosen pair.
+SEEDS = tuple(
+    int(v) for v in os.environ.get("TW_STREAM_SEEDS", "").split(",") if v.strip()
+) or tuple(random.SystemRandom().randrange(1_000_000) for _ in range(2))
 SEGMENTS = (("S1", 0.5, 5.5), ("S2", 5.5, 10.5))
 PILLAR_X_M = 6.5
 
@@ -145,22 +150,23 @@ def test_stream_cut_mid_run_resumes_losing_nothing_and_finds_the_moved_pillar(
 
         async def runs() -> tuple[Any, Any, Any, Any, int]:
             common = dict(scene=SCENE, mover=MOVER, ack_timeout_s=10.0, backoff_initial_s=0.1)
-            ref = await stream_simulated(server.base, mover, str(tube_a), seed=3, **common)
+            print(f"stream seeds: TW_STREAM_SEEDS={SEEDS[0]},{SEEDS[1]}")
+            ref = await stream_simulated(server.base, mover, str(tube_a), seed=SEEDS[0], **common)
             proxy = CuttingProxy(port, cut_after_bytes=3_000_000)
             proxy_port = await proxy.start()
             cut = await stream_simulated(
-                f"http://127.0.0.1:{proxy_port}", mover, str(tube_a), seed=4,
+                f"http://127.0.0.1:{proxy_port}", mover, str(tube_a), seed=SEEDS[1],
                 changes=MOVED, **common,
             )  # fmt: skip
             assert proxy.server is not None
             proxy.server.close()
             # The same run without a cut, into a tube of its own (as references there).
             whole = await stream_simulated(
-                server.base, mover, str(tube_b), seed=4, changes=MOVED, **common
+                server.base, mover, str(tube_b), seed=SEEDS[1], changes=MOVED, **common
             )
             # Streaming a finished run again sends nothing and stores nothing.
             again = await stream_simulated(
-                server.base, mover, str(tube_a), seed=4, changes=MOVED,
+                server.base, mover, str(tube_a), seed=SEEDS[1], changes=MOVED,
                 run_id=cut.run_id, **common,
             )  # fmt: skip
             return ref, cut, whole, again, proxy.cuts

@@ -27,6 +27,29 @@ def test_points_in_touching_voxels_group_and_stray_points_do_not() -> None:
     assert len(set(g.labels[:200])) == 1 and len(set(g.labels[200:400])) == 1
 
 
+def _line(x: float) -> np.ndarray:
+    """One scan line across a 10 cm wide, 1 m tall face at y = -0.5 m: a point every 1 cm."""
+    y, z = np.meshgrid(np.arange(-0.55, -0.45, 0.01), np.arange(0.0, 1.0, 0.01))
+    return np.column_stack([np.full(y.size, x), y.ravel(), z.ravel()])
+
+
+def test_an_object_on_two_sparse_lines_is_one_group_whatever_the_lines_phase() -> None:
+    # Two scan lines 50 mm apart on a 10 cm object: with 4 cm cells alone, lines at 6.478 and
+    # 6.528 m fall in cells 161 and 163 with an empty one between (two one-line groups, each
+    # unconfirmed); cells of 1.25 line spacings along x keep them one group at every phase.
+    for phase in np.linspace(0.0, 0.05, 11):
+        pts = np.vstack([_line(x) for x in 6.45 + phase + np.array([0.0, 0.05]) if x < 6.55])
+        changed = np.ones(len(pts), bool)
+        assert group_points(pts, changed, PARAMS, 4, line_spacing_m=0.05).n_groups == 1, phase
+    pts = np.vstack([_line(6.478), _line(6.528)])
+    changed = np.ones(len(pts), bool)
+    assert group_points(pts, changed, PARAMS, 4).n_groups == 2  # cubes: the lines split
+    assert group_points(pts, changed, PARAMS, 4, line_spacing_m=0.05).n_groups == 1
+    # Lines farther apart than the bridge are not joined: each stays a group of its own.
+    far = np.vstack([_line(6.40), _line(6.55)])
+    assert group_points(far, np.ones(len(far), bool), PARAMS, 4, line_spacing_m=0.15).n_groups == 2
+
+
 def _anomalies(cmp_changed: np.ndarray | None, ref_changed: np.ndarray | None):  # noqa: ANN202
     cmp = np.vstack([blob((2.0, 0.5, 0.3)), blob((6.0, -0.5, 0.3))])
     ref = np.vstack([blob((2.05, 0.5, 0.3)), blob((9.0, 0.0, 1.0))])

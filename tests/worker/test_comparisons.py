@@ -111,7 +111,7 @@ def test_the_obstacle_is_found_and_everything_is_stored(
     assert job["timings_s"]["total"] > 0
     assert job["tube"]["diameter_m"]["mean"] == pytest.approx(2.4, abs=0.02)
     anomalies = client.get(f"/api/v1/comparisons/{job['id']}/anomalies", headers=op).json()
-    assert anomalies["count"] == job["anomaly_count"] == len(anomalies["data"]) >= 1
+    assert anomalies["count"] == job["anomaly_count"] == len(anomalies["data"]) == 1
     _assert_same_as_core(anomalies["data"], _core_anomalies(REFERENCE, CHANGED, tmp_path))
     (a,) = _obstacle_anomalies(anomalies["data"])
     assert a["kind"] == "appeared" and a["review_status"] == "new" and a["severity"] == "high"
@@ -235,7 +235,7 @@ def test_a_task_run_twice_leaves_one_set_of_anomalies(
 ) -> None:
     _, job = changed_job
     before = _anomaly_rows(stack, job["id"])
-    assert len(before) == job["anomaly_count"] >= 1
+    assert len(before) == job["anomaly_count"] == 1
     # The broker delivers the same message again (Redis visibility timeout, a re-queue).
     celery = make_celery(stack.settings)
     for _ in range(2):
@@ -266,7 +266,7 @@ def test_two_deliveries_at_once_run_the_job_once(
     time.sleep(2.0)
     job = client.get(f"/api/v1/comparisons/{cid}", headers=auth(tokens["operator"])).json()
     assert job["status"] == "done" and job["attempts"] == 1
-    assert len(_anomaly_rows(stack, cid)) == job["anomaly_count"] >= 1
+    assert len(_anomaly_rows(stack, cid)) == job["anomaly_count"] == 1
 
 
 def test_progress_is_written_to_the_job_row(stack: Stack, changed_job: tuple[dict, dict]) -> None:
@@ -321,7 +321,7 @@ def test_a_running_job_whose_worker_died_is_requeued_and_finished(
 ) -> None:
     cid = _orphan(stack, client, tokens, "running")
     job = wait_for_comparison(client, tokens["operator"], cid, timeout_s=60, worker=worker)
-    assert job["status"] == "done" and job["attempts"] == 2 and job["anomaly_count"] >= 1
+    assert job["status"] == "done" and job["attempts"] == 2 and job["anomaly_count"] == 1
 
 
 def test_a_queued_job_without_a_message_is_sent_when_a_worker_starts(
@@ -336,7 +336,7 @@ def test_a_queued_job_without_a_message_is_sent_when_a_worker_starts(
     second = start_worker(stack)
     try:
         job = wait_for_comparison(client, tokens["operator"], cid, timeout_s=60, worker=second)
-        assert job["status"] == "done" and job["anomaly_count"] >= 1
+        assert job["status"] == "done" and job["anomaly_count"] == 1
         health = client.get("/api/v1/health").json()
         assert health["workers"] == 2
     finally:
@@ -375,7 +375,7 @@ def test_database_outage_is_retried_with_backoff(
             conn.execute(sa.text(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true'))
         admin.dispose()
     job = wait_for_comparison(client, tokens["operator"], cid, timeout_s=90, worker=worker)
-    assert job["status"] == "done" and job["anomaly_count"] >= 1
+    assert job["status"] == "done" and job["anomaly_count"] == 1
 
 
 def test_consumed_messages_are_pruned_from_the_local_broker(
@@ -425,7 +425,7 @@ def test_the_las_export_carries_deviation_and_labels_of_the_stored_result(
     las = laspy.read(io.BytesIO(r.content))
     assert str(las.header.version) == "1.4" and las.point_format.id == 6
     anomalies = client.get(f"/api/v1/comparisons/{job['id']}/anomalies", headers=op).json()
-    assert anomalies["count"] >= 1
+    assert anomalies["count"] == 1
     anomaly, label, source = np.asarray(las.anomaly), np.asarray(las.label), np.asarray(las.source)
     deviation = np.asarray(las.deviation_m)
     assert (np.asarray(las.point_source_id) == source).all()

@@ -28,6 +28,10 @@ class ObjectParams(BaseModel):
 
     cluster_voxel_m: float = 0.04
     """Changed points in touching voxels of this size form one group."""
+    bridge_lines_up_to_m: float = 0.10
+    """Along x the voxels are at least 1.25 scan-line spacings long where lines are up to this
+    far apart, so the same object seen on consecutive lines is one group whatever the lines'
+    phase (two lines 50 mm apart could fall in 4 cm voxels with an empty one between)."""
     min_points: int = 15
     min_partner_points: int = 4
     """A smaller group still counts as the other half of a displacement (a move along x often
@@ -95,15 +99,20 @@ def group_points(
     changed: NDArray[np.bool_],
     params: ObjectParams,
     min_points: int | None = None,
+    line_spacing_m: float = 0.0,
 ) -> Grouping:
     """Connected components of the changed points (N, 3) on a voxel grid, of at least
-    ``min_points`` (default ``params.min_points``) points."""
+    ``min_points`` (default ``params.min_points``) points; ``line_spacing_m`` is the spacing
+    of the scan lines these points lie on (see ``ObjectParams.bridge_lines_up_to_m``)."""
     labels = np.full(len(points), -1, dtype=np.int32)
     idx = np.flatnonzero(changed)
     if len(idx) == 0:
         return Grouping(labels, 0)
     p = np.asarray(points[idx], dtype=np.float64)
-    v = np.floor(p / params.cluster_voxel_m).astype(np.int64)
+    cell = np.full(3, params.cluster_voxel_m)
+    if 0.0 < line_spacing_m <= params.bridge_lines_up_to_m:
+        cell[0] = max(cell[0], 1.25 * line_spacing_m)
+    v = np.floor(p / cell).astype(np.int64)
     lo = v.min(axis=0)
     v -= lo
     shape = tuple(int(s) for s in v.max(axis=0) + 1)

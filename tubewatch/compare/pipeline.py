@@ -177,8 +177,12 @@ def compare(
         envelope_intrusions(cmp_aligned, params.tube.envelope) if params.tube.envelope else None
     )
     small = params.objects.min_partner_points
-    cmp_groups = group_points(cmp_aligned, changes.comparison.changed, params.objects, small)
-    ref_groups = group_points(ref_model.points, changes.reference.changed, params.objects, small)
+    cmp_groups = group_points(
+        cmp_aligned, changes.comparison.changed, params.objects, small, cmp_model.line_spacing_m
+    )
+    ref_groups = group_points(
+        ref_model.points, changes.reference.changed, params.objects, small, ref_model.line_spacing_m
+    )
     objects = build_anomalies(
         cmp_aligned,
         changes.comparison.deviation_m,
