@@ -28,6 +28,7 @@ def render_comparison_png(result: ComparisonResult, path: Path, *, n_max: int = 
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
 
     ref = _thin(result.reference_points, n_max, 1)
     cmp_all = result.aligned_comparison.points
@@ -47,7 +48,7 @@ def render_comparison_png(result: ComparisonResult, path: Path, *, n_max: int = 
         for a in result.anomalies:
             lo, hi = np.asarray(a.bbox_min), np.asarray(a.bbox_max)
             ax.add_patch(
-                plt.Rectangle(
+                Rectangle(
                     (lo[i] + x0, lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ec=RED, lw=1
                 )
             )

@@ -73,7 +73,9 @@ class RangeImage:
     axis_yz_m: tuple[float, float]
 
 
-def polar(points: NDArray[np.floating], axis_yz: tuple[float, float]) -> tuple[NDArray, NDArray]:
+def polar(
+    points: NDArray[np.floating], axis_yz: tuple[float, float]
+) -> tuple[NDArray[np.floating], NDArray[np.floating]]:
     """Beam angle (rad, in [-pi, pi)) and in-plane range (m) of points (N, 3) about the axis."""
     dy = points[:, 1] - axis_yz[0]
     dz = points[:, 2] - axis_yz[1]

@@ -30,7 +30,9 @@ class ScanModel:
     planes: VoxelMap
     noise_sigma_m: float
     line_spacing_m: float
-    _images: dict = field(default_factory=dict, repr=False)
+    _images: dict[tuple[float, float, FreeSpaceParams], RangeImage] = field(
+        default_factory=dict, repr=False
+    )
 
     @classmethod
     def build(

@@ -18,7 +18,9 @@ _OFFSET = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
 
 
-def voxel_coords(points: NDArray[np.floating], size_m: NDArray[np.float64] | float) -> NDArray:
+def voxel_coords(
+    points: NDArray[np.floating], size_m: NDArray[np.float64] | float
+) -> NDArray[np.int64]:
     """(N, 3) int64 voxel indices of ``points`` (N, 3) for voxel edge(s) ``size_m``."""
     return np.floor(np.asarray(points, dtype=np.float64) / size_m).astype(np.int64)
 
@@ -56,7 +58,7 @@ class VoxelMap:
     covariances: NDArray[np.float64] | None
     point_voxel: NDArray[np.intp]
     size_m: NDArray[np.float64]
-    plane_cache: dict = field(default_factory=dict, repr=False)
+    plane_cache: dict[tuple[int, bool], Planes] = field(default_factory=dict, repr=False)
     """Planes already fitted to this map, by (min_points, pooled): registration and detection
     share one reference map."""
 
@@ -156,7 +158,9 @@ class Planes:
 _NEIGHBOURS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)])
 
 
-def pooled_moments(vmap: VoxelMap) -> tuple[NDArray, NDArray, NDArray]:
+def pooled_moments(
+    vmap: VoxelMap,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Counts (V,), means (V, 3) and covariances (V, 3, 3) of each voxel with its 26 neighbours.
 
     A noisy surface lying along a voxel boundary splits between two voxels, each holding one

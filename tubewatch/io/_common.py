@@ -155,7 +155,9 @@ def unpack_rgb(packed: NDArray[Any]) -> NDArray[np.uint8]:
     return rgb
 
 
-def pack_rgb(rgb: NDArray[np.uint8], alpha: NDArray[np.uint8] | None = None) -> NDArray[np.uint32]:
+def pack_rgb(
+    rgb: NDArray[np.uint8], alpha: NDArray[np.generic] | None = None
+) -> NDArray[np.uint32]:
     """(N, 3) uint8 colours (and optional (N,) alpha) to PCL's packed uint32 a<<24|r<<16|g<<8|b."""
     c = rgb.astype(np.uint32)
     packed: NDArray[Any] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]

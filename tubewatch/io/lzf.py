@@ -167,6 +167,7 @@ def decompress(data: bytes | bytearray | memoryview, size: int) -> bytes | bytea
         )
     if _lzf is None or size == 0:
         return decompress_reference(data, size)
+    out: bytes | None  # python-lzf has no type information
     try:
         out = _lzf.decompress(bytes(data), size)
     except ValueError:

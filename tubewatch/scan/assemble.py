@@ -363,7 +363,7 @@ def _place(
         points[start : start + len(sel)] = _place_chunk(r, angle, t, (ts, ch, q), T, origin_m)
         on_progress((start + len(sel)) / len(kept))
 
-    fields: dict[str, NDArray] = {
+    fields: dict[str, NDArray[np.generic]] = {
         "timestamp_s": beams.time_s[keep],
         "line": beams.line[keep],
     }

@@ -18,6 +18,7 @@ along the tube give the uncertainty (their scatter, which also shows a mover tha
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,7 +53,9 @@ def _wrap(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _spread(steps: NDArray[np.float64], axis: int = -1) -> tuple[NDArray, NDArray]:
+def _spread(
+    steps: NDArray[np.float64], axis: int = -1
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Relative MAD and median of |steps| along ``axis`` (steps of 0 are ignored)."""
     s = np.abs(steps)
     s = np.where(s > 1e-9, s, np.nan)
@@ -62,7 +65,9 @@ def _spread(steps: NDArray[np.float64], axis: int = -1) -> tuple[NDArray, NDArra
     return mad / np.maximum(m, 1e-12), m
 
 
-def _pairs_in_order(yz: NDArray[np.float64], n: int, seed: int) -> tuple[NDArray, NDArray]:
+def _pairs_in_order(
+    yz: NDArray[np.float64], n: int, seed: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(a, b), each (M, 2): consecutive points of blocks spread over the scan (file order)."""
     length = 40
     starts = np.random.default_rng(seed).integers(0, max(len(yz) - length, 1), n // length + 1)
@@ -70,7 +75,9 @@ def _pairs_in_order(yz: NDArray[np.float64], n: int, seed: int) -> tuple[NDArray
     return yz[idx[:, :-1]].reshape(-1, 2), yz[idx[:, 1:]].reshape(-1, 2)
 
 
-def _slices(points: NDArray[np.float64], spacing_m: float, n: int, seed: int) -> list:
+def _slices(
+    points: NDArray[np.float64], spacing_m: float, n: int, seed: int
+) -> list[NDArray[np.float64]]:
     """Thin cross-sections (K_i, 2) of about one scan line each, at random places along x."""
     x = points[:, 0]
     lo, hi = float(x.min()), float(x.max())
@@ -80,7 +87,7 @@ def _slices(points: NDArray[np.float64], spacing_m: float, n: int, seed: int) ->
     order = np.argsort(x)
     xs = x[order]
     half = 0.2 * spacing_m
-    out = []
+    out: list[NDArray[np.float64]] = []
     for xc in centres:
         a, b = np.searchsorted(xs, [xc - half, xc + half])
         if b - a >= 20:
@@ -88,7 +95,9 @@ def _slices(points: NDArray[np.float64], spacing_m: float, n: int, seed: int) ->
     return out
 
 
-def _pairs_sorted(slices: list, c: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+def _pairs_sorted(
+    slices: list[NDArray[np.float64]], c: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(a, b): neighbours in angle about c within each slice (the firing order, if c is right)."""
     a_list, b_list = [], []
     for q in slices:
@@ -100,7 +109,9 @@ def _pairs_sorted(slices: list, c: NDArray[np.float64]) -> tuple[NDArray, NDArra
     return np.concatenate(a_list), np.concatenate(b_list)
 
 
-def _grid_costs(a: NDArray, b: NDArray, cands: NDArray[np.float64]) -> NDArray[np.float64]:
+def _grid_costs(
+    a: NDArray[np.float64], b: NDArray[np.float64], cands: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """Relative spread of the steps a -> b (M, 2) about each candidate (K, 2): (K,)."""
     out = np.empty(len(cands))
     for start in range(0, len(cands), 64):
@@ -113,7 +124,13 @@ def _grid_costs(a: NDArray, b: NDArray, cands: NDArray[np.float64]) -> NDArray[n
     return out
 
 
-def _grid(cost, lo: NDArray, hi: NDArray, n: int, rounds: int) -> NDArray[np.float64]:  # noqa: ANN001
+def _grid(
+    cost: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    lo: NDArray[np.float64],
+    hi: NDArray[np.float64],
+    n: int,
+    rounds: int,
+) -> NDArray[np.float64]:
     """Best of an n x n grid over [lo, hi], refined ``rounds`` times about the best cell."""
     centre, span = 0.5 * (lo + hi), hi - lo
     for _ in range(rounds):
@@ -126,7 +143,7 @@ def _grid(cost, lo: NDArray, hi: NDArray, n: int, rounds: int) -> NDArray[np.flo
 
 
 def _refine(
-    a: NDArray, b: NDArray, c: NDArray[np.float64], iterations: int = 8
+    a: NDArray[np.float64], b: NDArray[np.float64], c: NDArray[np.float64], iterations: int = 8
 ) -> tuple[NDArray[np.float64], float, float]:
     """Gauss-Newton on the unit steps: min over (c, d) of sum (|step_i(c)| - d)^2, the steps
     within 30 % of the median (drops and line ends excluded). Returns c, spread, increment."""
@@ -170,7 +187,7 @@ def estimate_axis(points: NDArray[np.floating], *, seed: int = 0) -> AxisEstimat
     a, b = _pairs_in_order(yz, 20000, seed + 1)
     c, uniformity, step = _refine(a, b, c)
     method = "firing-order"
-    slices: list = []
+    slices: list[NDArray[np.float64]] = []
     if not uniformity <= MAX_UNIFORMITY:
         slices = _slices(pts, estimate_line_spacing(pts), 60, seed)
         coarse = slices[:15]
@@ -191,7 +208,11 @@ def estimate_axis(points: NDArray[np.floating], *, seed: int = 0) -> AxisEstimat
 
 
 def _window_scatter(
-    pts: NDArray[np.float64], c: NDArray[np.float64], method: str, slices: list, seed: int
+    pts: NDArray[np.float64],
+    c: NDArray[np.float64],
+    method: str,
+    slices: list[NDArray[np.float64]],
+    seed: int,
 ) -> tuple[float, int]:
     """Uncertainty of the axis: the scatter of estimates in windows along the scan, each refined
     from the whole-scan estimate, over the root of their number (at least 0.2 mm). A mover that

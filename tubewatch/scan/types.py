@@ -71,7 +71,7 @@ class PointCloud:
     """
 
     points: NDArray[np.float32]
-    fields: Mapping[str, NDArray] = field(default_factory=dict)
+    fields: Mapping[str, NDArray[np.generic]] = field(default_factory=dict)
     origin: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
     width: int = 0
     height: int = 1
@@ -104,7 +104,7 @@ class PointCloud:
         """(N,) True where all three coordinates are finite."""
         return np.asarray(np.isfinite(self.points).all(axis=1))
 
-    def select(self, mask_or_index: NDArray) -> PointCloud:
+    def select(self, mask_or_index: NDArray[np.bool_] | NDArray[np.integer]) -> PointCloud:
         """A new unorganised cloud of the selected points, fields carried along."""
         pts = self.points[mask_or_index]
         fields = {k: v[mask_or_index] for k, v in self.fields.items()}

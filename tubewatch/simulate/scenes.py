@@ -333,7 +333,13 @@ def _walls(scene: SceneParams, top_m: float) -> list[Part]:
         x0, k = -m, 0
 
         def wall(
-            a: float, b: float, z0: float, z1: float, name: str, y: float = y, out: list = parts
+            a: float,
+            b: float,
+            z0: float,
+            z1: float,
+            name: str,
+            y: float = y,
+            out: list[Part] = parts,
         ) -> None:
             if b - a > 1e-6 and z1 - z0 > 1e-6:
                 out.append(

@@ -138,7 +138,8 @@ class SimulatedRun:
         )
         offsets = np.cumsum([0] + [len(lb) for lb in self.labels[:-1]])
         flat = np.concatenate(self.labels) if self.labels else np.empty(0, np.int32)
-        return flat[offsets[line] + beam.astype(np.int64)]
+        part: NDArray[np.int32] = flat[offsets[line] + beam.astype(np.int64)]
+        return part
 
     def affine_scene_to_cloud(self, chainage_origin_m: float) -> NDArray[np.float64]:
         """(4, 4) affine map from scene coordinates to this run's assembled cloud (local to

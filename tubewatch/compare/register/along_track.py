@@ -78,7 +78,8 @@ class Measurement:
     def sigma_m(self) -> float:
         """1-sigma error of the middle shift, as if uniform over the whole interval (margin
         included: a line misread at an end is what the margin is for)."""
-        return (self.hi_m - self.lo_m) / np.sqrt(12.0)
+        sigma: float = (self.hi_m - self.lo_m) / np.sqrt(12.0)
+        return sigma
 
     @property
     def shift_m(self) -> float:
@@ -125,7 +126,10 @@ class AlongTrackFit:
             return np.full(len(points), self.unfixed_sigma_m)
         p = np.asarray(points, dtype=np.float64)
         g = np.column_stack([np.ones(len(p)), *(p[:, i] - self.centre[i] for i in range(3))])
-        return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, self.covariance, g), 0.0))
+        sigma: NDArray[np.float64] = np.sqrt(
+            np.maximum(np.einsum("ij,jk,ik->i", g, self.covariance, g), 0.0)
+        )
+        return sigma
 
     def x_bound_at(self, points: NDArray[np.floating]) -> NDArray[np.float64]:
         """(N,) how far x may be off at points (N, 3): ``bound_sigmas`` of the uncertainty."""
@@ -196,10 +200,13 @@ def _line_positions(x: NDArray[np.float64], spacing_m: float) -> NDArray[np.floa
         return pos
     gap = np.diff(pos)
     nearest = np.minimum(np.r_[np.inf, gap], np.r_[gap, np.inf])
-    return pos[nearest <= 2.5 * spacing_m]
+    kept: NDArray[np.float64] = pos[nearest <= 2.5 * spacing_m]
+    return kept
 
 
-def _run_near(lines: NDArray[np.float64], spacing_m: float, x0: float, x1: float) -> NDArray:
+def _run_near(
+    lines: NDArray[np.float64], spacing_m: float, x0: float, x1: float
+) -> NDArray[np.float64]:
     """The run of lines (consecutive within 1.6 line spacings: one fixture) that overlaps
     [x0, x1] most, or is nearest to it."""
     if len(lines) == 0:

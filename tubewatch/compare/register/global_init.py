@@ -23,7 +23,9 @@ def fpfh_ransac(
     v = params.global_fallback_voxel_m
     reg = o3d.pipelines.registration
 
-    def prep(points: NDArray[np.float64]) -> tuple:
+    def prep(
+        points: NDArray[np.float64],
+    ) -> tuple[o3d.geometry.PointCloud, o3d.pipelines.registration.Feature]:
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(v)
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * v, max_nn=30))
         feat = reg.compute_fpfh_feature(  # type: ignore[call-arg]

@@ -51,7 +51,8 @@ def _rotation(omega: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.eye(3)
     k = omega / theta
     K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+    R: NDArray[np.float64] = np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+    return R
 
 
 def robust_icp(
