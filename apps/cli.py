@@ -190,8 +190,8 @@ def format_summary(result: ComparisonResult) -> str:
             f"{a.max_deviation_m * 1000:.0f} mm  {a.n_points} pts  {a.severity}"
         )
     summ = result.tube.summary()
-    d, w, h = (summ.get(k, {}).get("mean") for k in ("diameter_m", "width_m", "height_m"))
-    section = summ.get("section", "circular")
+    d, w, h = (summ["diameter_m"]["mean"], summ["width_m"]["mean"], summ["height_m"]["mean"])
+    section = summ["section"]
     if section == "rectangular":
         shape = "rectangular section " + (f"{w:.3f} m wide" if w else "(width not seen)")
         shape += f", {h:.3f} m high" if h else ""

@@ -214,7 +214,7 @@ def _scan_tube_summary(result: Any, params: Any) -> dict[str, Any]:
         params.tube,
         chainage_origin_m=float(result.reference_origin[0]),
     )
-    summary: dict[str, Any] = profile.summary()
+    summary = profile.summary()
     summary["min_clearance_m"] = result.tube.min_clearance_m
     return dict(_finite_or_none(summary))
 

@@ -8,7 +8,7 @@ group close to each other are one object that moved: kind "displaced".
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,6 +42,25 @@ class ObjectParams(BaseModel):
     severity_medium_m: float = 0.05
 
 
+class AnomalyJSON(TypedDict):
+    """:meth:`Anomaly.to_json_dict`: one entry of a comparison's ``anomalies`` (metres)."""
+
+    id: int
+    kind: AnomalyKind
+    centroid: list[float]
+    bbox_min: list[float]
+    bbox_max: list[float]
+    chainage_m: float
+    max_deviation_m: float
+    mean_deviation_m: float
+    n_points: int
+    severity: Severity
+    in_envelope: bool
+    displacement_m: list[float] | None
+    n_points_comparison: int
+    n_points_reference: int
+
+
 @dataclass(frozen=True)
 class Anomaly:
     """One anomaly. Coordinates are metres in the reference cloud's local frame; ``chainage_m``
@@ -63,7 +82,7 @@ class Anomaly:
     n_points_reference: int = 0
     notes: tuple[str, ...] = field(default_factory=tuple)
 
-    def to_json_dict(self) -> dict:
+    def to_json_dict(self) -> AnomalyJSON:
         return {
             "id": self.id,
             "kind": self.kind,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
+from typing import Any, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,12 +18,14 @@ from pydantic import BaseModel, ConfigDict
 from tubewatch.compare.detect import ChangeResult, DetectionParams, detect_changes
 from tubewatch.compare.objects import (
     Anomaly,
+    AnomalyJSON,
     ObjectParams,
     add_envelope_intrusions,
     build_anomalies,
     group_points,
 )
 from tubewatch.compare.register import (
+    RegistrationJSON,
     RegistrationParams,
     RegistrationResult,
     register,
@@ -31,6 +34,7 @@ from tubewatch.compare.scan_model import ScanModel
 from tubewatch.compare.tube import (
     TubeParams,
     TubeProfile,
+    TubeProfileJSON,
     analyse_tube,
     envelope_intrusions,
     min_clearance,
@@ -54,6 +58,28 @@ class PipelineParams(BaseModel):
     def with_threshold(self, threshold_m: float) -> PipelineParams:
         det = self.detection.model_copy(update={"threshold_m": threshold_m})
         return self.model_copy(update={"threshold_m": threshold_m, "detection": det})
+
+
+class GeometryJSON(TypedDict):
+    """Each scan's :class:`ScannerGeometry` as used, dumped as JSON (None: not known)."""
+
+    reference: dict[str, Any] | None
+    comparison: dict[str, Any] | None
+
+
+class ComparisonJSON(TypedDict):
+    """The ``tubewatch compare --json`` contract: :meth:`ComparisonResult.to_json_dict`."""
+
+    registration: RegistrationJSON
+    anomalies: list[AnomalyJSON]
+    tube: TubeProfileJSON
+    timings_s: dict[str, float]
+    params: dict[str, Any]
+    """:class:`PipelineParams` dumped as JSON."""
+    reference_origin: list[float]
+    noise_sigma_m: float
+    unconfirmed_changes: int
+    geometry: GeometryJSON
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,7 +111,7 @@ class ComparisonResult:
     comparison_geometry: ScannerGeometry | None = None
     """Each scan's scanner geometry as used (the comparison's in its own frame)."""
 
-    def to_json_dict(self) -> dict:
+    def to_json_dict(self) -> ComparisonJSON:
         """The ``tubewatch compare --json`` contract."""
         return {
             "registration": self.registration.to_json_dict(),
@@ -103,7 +129,7 @@ class ComparisonResult:
         }
 
 
-def _geometry_json(geometry: ScannerGeometry | None) -> dict | None:
+def _geometry_json(geometry: ScannerGeometry | None) -> dict[str, Any] | None:
     return None if geometry is None else geometry.model_dump(mode="json")
 
 

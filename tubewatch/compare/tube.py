@@ -19,6 +19,7 @@ floor was not seen).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,6 +51,45 @@ class TubeParams(BaseModel):
     """None: no envelope check."""
     envelope_min_points: int = 5
     """Points inside the envelope needed to raise an intrusion (one stray return is noise)."""
+
+
+class Stat(TypedDict):
+    """Mean, min and max of a per-step quantity over the steps where it was fitted (None: none)."""
+
+    mean: float | None
+    min: float | None
+    max: float | None
+
+
+class TubeSummary(TypedDict):
+    """:meth:`TubeProfile.summary`: the profile in a few numbers (metres, percent)."""
+
+    section: str
+    width_m: Stat
+    height_m: Stat
+    steps: int
+    step_m: float | None
+    gradient_percent: float
+    diameter_m: Stat
+    ovality: Stat
+    circle_fit_rms_m: Stat
+    envelope_points: int
+    min_clearance_m: float | None
+
+
+class TubeProfileJSON(TypedDict):
+    """:meth:`TubeProfile.to_json_dict`: the summary and every step (None where unfit)."""
+
+    summary: TubeSummary
+    section: str
+    width_m: list[float | None]
+    height_m: list[float | None]
+    chainage_m: list[float | None]
+    centre_y_m: list[float | None]
+    centre_z_m: list[float | None]
+    diameter_m: list[float | None]
+    ovality: list[float | None]
+    gradient_percent: list[float | None]
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,8 +124,8 @@ class TubeProfile:
             self.height_m if self.height_m is not None else empty,
         )
 
-    def summary(self) -> dict:
-        def stat(a: NDArray[np.float64]) -> dict:
+    def summary(self) -> TubeSummary:
+        def stat(a: NDArray[np.float64]) -> Stat:
             ok = np.isfinite(a)
             if not ok.any():
                 return {"mean": None, "min": None, "max": None}
@@ -110,8 +150,8 @@ class TubeProfile:
             "min_clearance_m": self.min_clearance_m,
         }
 
-    def to_json_dict(self) -> dict:
-        def clean(a: NDArray[np.float64]) -> list:
+    def to_json_dict(self) -> TubeProfileJSON:
+        def clean(a: NDArray[np.float64]) -> list[float | None]:
             return [None if not np.isfinite(v) else float(v) for v in np.ravel(a)]
 
         width, height = self._sides()
@@ -297,7 +337,10 @@ def envelope_intrusions(
 ) -> NDArray[np.bool_]:
     """(N,) True for points (N, 3) inside the vehicle envelope."""
     c = np.asarray(envelope.centre_yz_m)
-    return np.linalg.norm(np.asarray(points)[:, 1:3] - c, axis=1) < envelope.radius_m
+    inside: NDArray[np.bool_] = (
+        np.linalg.norm(np.asarray(points)[:, 1:3] - c, axis=1) < envelope.radius_m
+    )
+    return inside
 
 
 def min_clearance(points: NDArray[np.floating], envelope: EnvelopeParams) -> float:

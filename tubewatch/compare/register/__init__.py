@@ -15,6 +15,7 @@ FPFH + RANSAC (:mod:`.global_init`) remains the fallback when no prior exists.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
@@ -91,6 +92,37 @@ OUTDOOR_SCAN_PARAMS = RegistrationParams(
 metres across): a 25 cm voxel, wide gates, rigid (no along-track scale, no fixtures to fix x)."""
 
 
+class AlongTrackJSON(TypedDict):
+    """The along-track fit in :meth:`RegistrationResult.to_json_dict`: the coefficients of
+    :class:`AlongTrackFit` (metres, metres per metre), ``fixtures`` measured, ``agreeing`` kept."""
+
+    fixed: bool
+    offset_m: float
+    scale: float
+    shear_y: float
+    shear_z: float
+    fixtures: int
+    agreeing: int
+
+
+class RegistrationJSON(TypedDict):
+    """:meth:`RegistrationResult.to_json_dict` (metres; None for NaN)."""
+
+    T_reference_comparison: list[list[float]]
+    rmse_m: float
+    converged: bool
+    iterations: int
+    degenerate_axes: list[str]
+    scale_x: float
+    n_inliers: int
+    alignment_error_m: float
+    along_track_sigma_m: float | None
+    method: str
+    along_track_windows: int
+    along_track: AlongTrackJSON | None
+    notes: list[str]
+
+
 @dataclass(frozen=True, eq=False)
 class RegistrationResult:
     """Outcome of :func:`register`.
@@ -131,7 +163,7 @@ class RegistrationResult:
             return np.full(len(points_in_reference), np.nan)
         return self.along_track.x_bound_at(points_in_reference)
 
-    def to_json_dict(self) -> dict:
+    def to_json_dict(self) -> RegistrationJSON:
         fit = self.along_track
         return {
             "T_reference_comparison": self.T_reference_comparison.tolist(),
