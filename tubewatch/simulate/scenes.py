@@ -285,6 +285,33 @@ def _bracket_xs(scene: SceneParams) -> list[float]:
     return [s / 2 + k * s for k in range(int(math.floor(scene.length_m / s + 0.5)))]
 
 
+def _guideway_rail(scene: SceneParams) -> list[Part]:
+    """The 50 cm guideway rail along the floor of a flat-floored scene (none if switched off)."""
+    if not scene.guideway:
+        return []
+    xc, xl = scene.length_m / 2, scene.length_m + 2 * scene.margin_m
+    return [
+        Part(name="guideway", category="fixture", centre_m=(xc, 0, 0.04), size_m=(xl, 0.5, 0.08))
+    ]
+
+
+def _wall_brackets(scene: SceneParams, z_m: float) -> list[Part]:
+    """A bracket on each vertical side wall at every bracket position, centred at height z_m."""
+    bx, by, bz = scene.bracket_size_m
+    W = scene.width_m
+    return [
+        Part(
+            name=f"bracket_{side}{k:02d}",
+            category="fixture",
+            centre_m=(x, sign * (W / 2 - by / 2), z_m),
+            size_m=(bx, by, bz),
+            reflectivity=0.8,
+        )
+        for k, x in enumerate(_bracket_xs(scene))
+        for side, sign in (("L", 1.0), ("R", -1.0))
+    ]
+
+
 def _corridor(scene: SceneParams) -> list[Part]:
     L, m, W, H = scene.length_m, scene.margin_m, scene.width_m, scene.height_m
     t = 0.1  # shell thickness
@@ -295,30 +322,14 @@ def _corridor(scene: SceneParams) -> list[Part]:
     )
     parts = [Part(name=n, category="structure", centre_m=c, size_m=s) for n, c, s in shell]
     parts += _walls(scene, H)
-    if scene.guideway:
-        parts.append(
-            Part(
-                name="guideway", category="fixture", centre_m=(xc, 0, 0.04), size_m=(xl, 0.5, 0.08)
-            )
-        )
+    parts += _guideway_rail(scene)
     if scene.cable_tray:
         depth, thick = 0.3, 0.08
         centre = (xc, -W / 2 + depth / 2, scene.tray_height_m + thick / 2)
         parts.append(
             Part(name="cable_tray", category="fixture", centre_m=centre, size_m=(xl, depth, thick))
         )
-    bx, by, bz = scene.bracket_size_m
-    for k, x in enumerate(_bracket_xs(scene)):
-        for side, sign in (("L", 1.0), ("R", -1.0)):
-            parts.append(
-                Part(
-                    name=f"bracket_{side}{k:02d}",
-                    category="fixture",
-                    centre_m=(x, sign * (W / 2 - by / 2), scene.bracket_height_m),
-                    size_m=(bx, by, bz),
-                    reflectivity=0.8,
-                )
-            )
+    parts += _wall_brackets(scene, scene.bracket_height_m)
     return parts
 
 
@@ -411,24 +422,8 @@ def _horseshoe(scene: SceneParams) -> list[Part]:
         ),
     ]
     parts += _walls(scene, h)
-    if scene.guideway:
-        parts.append(
-            Part(
-                name="guideway", category="fixture", centre_m=(xc, 0, 0.04), size_m=(xl, 0.5, 0.08)
-            )
-        )
-    bx, by, bz = scene.bracket_size_m
-    for k, x in enumerate(_bracket_xs(scene)):
-        for side, sign in (("L", 1.0), ("R", -1.0)):
-            parts.append(
-                Part(
-                    name=f"bracket_{side}{k:02d}",
-                    category="fixture",
-                    centre_m=(x, sign * (W / 2 - by / 2), min(scene.bracket_height_m, h - bz)),
-                    size_m=(bx, by, bz),
-                    reflectivity=0.8,
-                )
-            )
+    parts += _guideway_rail(scene)
+    parts += _wall_brackets(scene, min(scene.bracket_height_m, h - scene.bracket_size_m[2]))
     return parts
 
 
