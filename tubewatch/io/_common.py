@@ -240,6 +240,16 @@ def atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
         raise
 
 
+def read_head(f: BinaryIO, kind: str) -> tuple[bytes, int]:
+    """The first HEADER_LIMIT_BYTES of an open file (where its header must end) and the file's
+    size in bytes; an empty file is refused, naming its ``kind`` ("PCD", "PLY")."""
+    file_size = os.fstat(f.fileno()).st_size
+    head = f.read(HEADER_LIMIT_BYTES)
+    if not head:
+        raise PointCloudFormatError(f"{kind} file is empty")
+    return head, file_size
+
+
 def read_exact(f: BinaryIO, size: int, what: str) -> bytes:
     """Read exactly ``size`` bytes or raise a truncation error naming ``what``."""
     data = f.read(size)

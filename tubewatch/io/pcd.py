@@ -34,6 +34,7 @@ from tubewatch.io._common import (
     pack_rgb,
     parse_origin_comment,
     read_exact,
+    read_head,
     unpack_rgb,
 )
 from tubewatch.scan.types import PointCloud
@@ -237,10 +238,7 @@ def parse_header(head: bytes, max_points: int) -> PcdHeader:
 def read_pcd(path: str | os.PathLike[str], max_points: int) -> LoadedCloud:
     """Read a PCD file into a PointCloud (see the module docstring for what is supported)."""
     with open(path, "rb") as f:
-        file_size = os.fstat(f.fileno()).st_size
-        head = f.read(HEADER_LIMIT_BYTES)
-        if not head:
-            raise PointCloudFormatError("PCD file is empty")
+        head, file_size = read_head(f, "PCD")
         header = parse_header(head, max_points)
         f.seek(header.data_offset)
         left = file_size - header.data_offset

@@ -31,6 +31,7 @@ from tubewatch.io._common import (
     localise,
     parse_origin_comment,
     read_exact,
+    read_head,
 )
 from tubewatch.scan.types import PointCloud
 
@@ -179,10 +180,7 @@ def parse_header(head: bytes, max_points: int) -> PlyHeader:
 def read_ply(path: str | os.PathLike[str], max_points: int) -> LoadedCloud:
     """Read the vertex element of a PLY file into a PointCloud."""
     with open(path, "rb") as f:
-        file_size = os.fstat(f.fileno()).st_size
-        head = f.read(HEADER_LIMIT_BYTES)
-        if not head:
-            raise PointCloudFormatError("PLY file is empty")
+        head, file_size = read_head(f, "PLY")
         header = parse_header(head, max_points)
         f.seek(header.data_offset)
         left = file_size - header.data_offset
