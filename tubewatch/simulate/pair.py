@@ -13,7 +13,7 @@ import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,12 +22,101 @@ from pydantic import BaseModel
 from tubewatch.scan.assemble import AssembleResult, assemble_with_stats
 from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
 from tubewatch.simulate.mover import MoverParams
-from tubewatch.simulate.scenes import Change, Part, SceneParams
+from tubewatch.simulate.scenes import Category, Change, Part, SceneParams
 from tubewatch.simulate.sensor import SensorParams, SimulatedRun, simulate_run
 
 TRUTH_FORMAT = "tubewatch-simulation-truth/1"
 
 _TRUTH_KIND = {"move": "displaced", "remove": "missing", "add": "appeared"}
+
+
+class Box(TypedDict):
+    """An axis-aligned box, metres: its (x, y, z) minimum and maximum corners."""
+
+    min: list[float]
+    max: list[float]
+
+
+class TruthObject(TypedDict):
+    """A part of either run: its box in the reference cloud's frame, the points that hit it."""
+
+    name: str
+    category: Category
+    shape: str
+    aabb_reference_m: Box
+    in_reference: bool
+    in_comparison: bool
+    points_reference: int
+    points_comparison: int
+
+
+class TruthChange(TypedDict):
+    """A change made between the runs; ``kind`` is the anomaly kind it should be found as."""
+
+    kind: str
+    object: str
+    category: Category
+    displacement_m: list[float]
+    displacement_reference_m: list[float]
+    aabb_before_m: Box | None
+    aabb_after_m: Box | None
+    points_before: int
+    points_after: int
+
+
+class RunTruth(TypedDict):
+    """One run's true motion errors, mount and assembly (4x4 matrices as nested lists)."""
+
+    seed: int
+    mover: dict[str, Any]
+    """:class:`MoverParams` dumped as JSON."""
+    encoder_scale_error: float
+    start_offset_m: float
+    mount_yaw_error_deg: float
+    mount_pitch_error_deg: float
+    mount_roll_error_deg: float
+    T_body_sensor_true: list[list[float]]
+    T_body_sensor_nominal: list[list[float]]
+    A_cloud_scene: list[list[float]]
+    n_lines: int
+    assemble_stats: dict[str, Any]
+    """:class:`AssembleStats` as a dict."""
+
+
+class RunsTruth(TypedDict):
+    reference: RunTruth
+    comparison: RunTruth
+
+
+class Residual(TypedDict):
+    rms: float
+    max: float
+
+
+class PointCounts(TypedDict):
+    reference: int
+    comparison: int
+
+
+class SimulationTruth(TypedDict):
+    """truth.json (format ``TRUTH_FORMAT``): what a comparison of the pair should find."""
+
+    format: str
+    params: dict[str, Any]
+    """:class:`SimulationParams` dumped as JSON."""
+    frame: str
+    chainage_origin_m: float
+    scene_chainage_m: float
+    objects: list[TruthObject]
+    changes: list[TruthChange]
+    runs: RunsTruth
+    A_reference_comparison_true: list[list[float]]
+    T_reference_comparison_true: list[list[float]]
+    scale_x_reference_comparison: float
+    rigid_residual_m: Residual
+    """Of the best rigid fit to the true affine map, over the comparison's points."""
+    mapping_exact: bool
+    n_points: PointCounts
 
 
 class SimulationParams(BaseModel, frozen=True):
@@ -60,7 +149,7 @@ class SimulatedPair:
     comparison_run: SimulatedRun
     reference_labels: NDArray[np.int32]
     comparison_labels: NDArray[np.int32]
-    truth: dict[str, Any]
+    truth: SimulationTruth
 
 
 @dataclass(frozen=True)
@@ -129,7 +218,7 @@ def simulate_pair(params: SimulationParams, on_progress: ProgressFn = no_progres
     )
 
 
-def _box(A: NDArray[np.float64], part: Part) -> dict[str, list[float]]:
+def _box(A: NDArray[np.float64], part: Part) -> Box:
     c = part.corners() @ A[:3, :3].T + A[:3, 3]
     return {"min": c.min(axis=0).tolist(), "max": c.max(axis=0).tolist()}
 
@@ -153,7 +242,7 @@ def _truth(
     results: list[AssembleResult],
     labels: list[NDArray[np.int32]],
     origin: float,
-) -> dict[str, Any]:
+) -> SimulationTruth:
     ref, cmp = runs
     A_ref, A_cmp = (run.affine_scene_to_cloud(origin) for run in runs)
     A_rc = A_ref @ np.linalg.inv(A_cmp)
@@ -169,7 +258,7 @@ def _truth(
     ]
     ref_index = {p.name: i for i, p in enumerate(ref.parts)}
     cmp_index = {p.name: i for i, p in enumerate(cmp.parts)}
-    objects = []
+    objects: list[TruthObject] = []
     for name in list(ref_index) + [n for n in cmp_index if n not in ref_index]:
         part = ref.parts[ref_index[name]] if name in ref_index else cmp.parts[cmp_index[name]]
         objects.append(
@@ -184,7 +273,7 @@ def _truth(
                 "points_comparison": int(counts[1][cmp_index[name]]) if name in cmp_index else 0,
             }
         )
-    changes = []
+    changes: list[TruthChange] = []
     for change in params.changes:
         name = change.name
         before = ref.parts[ref_index[name]] if name in ref_index else None
@@ -205,24 +294,10 @@ def _truth(
             }
         )
     exact = all(run.mover.attitude_wobble_deg == 0.0 for run in runs)
-    run_truth = {}
-    for key, run, result, A in zip(
-        ("reference", "comparison"), runs, results, (A_ref, A_cmp), strict=True
-    ):
-        run_truth[key] = {
-            "seed": run.seed,
-            "mover": run.mover.model_dump(mode="json"),
-            "encoder_scale_error": run.mover.encoder_scale_error,
-            "start_offset_m": run.mover.start_offset_m,
-            "mount_yaw_error_deg": run.mover.mount_yaw_error_deg,
-            "mount_pitch_error_deg": run.mover.mount_pitch_error_deg,
-            "mount_roll_error_deg": run.mover.mount_roll_error_deg,
-            "T_body_sensor_true": run.true_poses.T_body_sensor_true.tolist(),
-            "T_body_sensor_nominal": run.true_poses.T_body_sensor_nominal.tolist(),
-            "A_cloud_scene": A.tolist(),
-            "n_lines": len(run.lines),
-            "assemble_stats": asdict(result.stats),
-        }
+    run_truth: RunsTruth = {
+        "reference": _run_truth(ref, results[0], A_ref),
+        "comparison": _run_truth(cmp, results[1], A_cmp),
+    }
     return {
         "format": TRUTH_FORMAT,
         "params": params.model_dump(mode="json"),
@@ -241,6 +316,23 @@ def _truth(
         },
         "mapping_exact": exact,
         "n_points": {"reference": len(results[0].cloud), "comparison": len(results[1].cloud)},
+    }
+
+
+def _run_truth(run: SimulatedRun, result: AssembleResult, A: NDArray[np.float64]) -> RunTruth:
+    return {
+        "seed": run.seed,
+        "mover": run.mover.model_dump(mode="json"),
+        "encoder_scale_error": run.mover.encoder_scale_error,
+        "start_offset_m": run.mover.start_offset_m,
+        "mount_yaw_error_deg": run.mover.mount_yaw_error_deg,
+        "mount_pitch_error_deg": run.mover.mount_pitch_error_deg,
+        "mount_roll_error_deg": run.mover.mount_roll_error_deg,
+        "T_body_sensor_true": run.true_poses.T_body_sensor_true.tolist(),
+        "T_body_sensor_nominal": run.true_poses.T_body_sensor_nominal.tolist(),
+        "A_cloud_scene": A.tolist(),
+        "n_lines": len(run.lines),
+        "assemble_stats": asdict(result.stats),
     }
 
 
