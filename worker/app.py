@@ -6,7 +6,7 @@ The same task code runs on Redis (REDIS_URL) and on the embedded SQLite broker.
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from celery import signals
 
@@ -14,13 +14,17 @@ from backend.core.broker import make_celery, send_comparison
 from backend.core.settings import get_settings
 from worker.context import current_context
 
+if TYPE_CHECKING:  # imported when the worker is ready, as below
+    from worker.recovery import Supervisor
+
 log = logging.getLogger(__name__)
 
 settings = get_settings()
 app = make_celery(settings, main="tubewatch-worker")
 app.conf.include = ["worker.tasks"]
 
-_supervisor: dict[str, Any] = {}
+_supervisor: dict[str, Supervisor] = {}
+"""The recovery supervisor this worker process runs, under "current" while it is ready."""
 
 
 @signals.worker_ready.connect

@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import sqlalchemy as sa
@@ -33,6 +33,10 @@ from backend.services.history import track_comparison
 from tubewatch.io.decision import DecisionArtefact
 from tubewatch.io.viewer import ViewerArtefact
 from tubewatch.scan.geometry import ScannerGeometry
+
+if TYPE_CHECKING:  # the pipeline is imported when a job runs, not when the worker starts
+    from tubewatch.compare.pipeline import ComparisonResult, PipelineParams
+    from tubewatch.scan.types import PointCloud
 
 log = logging.getLogger(__name__)
 
@@ -154,7 +158,7 @@ def progress_writer(
     return on_progress
 
 
-def _load_scan(ctx: ServiceContext, scan_id: int, path: str, sha256: str) -> Any:
+def _load_scan(ctx: ServiceContext, scan_id: int, path: str, sha256: str) -> PointCloud:
     from tubewatch.io import read_point_cloud
 
     absolute = ctx.storage.absolute(path)
@@ -179,7 +183,7 @@ def _dumped(geometry: ScannerGeometry | None) -> dict[str, Any] | None:
     return None if geometry is None else _finite_or_none(geometry.model_dump(mode="json"))
 
 
-def _viewer_artefact(result: Any, chainage_start_m: float) -> ViewerArtefact:
+def _viewer_artefact(result: ComparisonResult, chainage_start_m: float) -> ViewerArtefact:
     return ViewerArtefact(
         reference_points=result.reference_points,
         comparison_points=result.aligned_comparison.points,
@@ -193,7 +197,7 @@ def _viewer_artefact(result: Any, chainage_start_m: float) -> ViewerArtefact:
     )
 
 
-def _decision_artefact(result: Any) -> DecisionArtefact:
+def _decision_artefact(result: ComparisonResult) -> DecisionArtefact:
     """Per point, changed or not and the tolerance it was held to (the pictures' measures)."""
     changes = result.changes
     return DecisionArtefact(
@@ -204,7 +208,7 @@ def _decision_artefact(result: Any) -> DecisionArtefact:
     )
 
 
-def _scan_tube_summary(result: Any, params: Any) -> dict[str, Any]:
+def _scan_tube_summary(result: ComparisonResult, params: PipelineParams) -> dict[str, Any]:
     """The tube as the comparison scan saw it (the core measures the reference's): the same
     analysis on the aligned comparison, so the geometry can be followed run by run."""
     from tubewatch.compare.tube import analyse_tube
