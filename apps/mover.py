@@ -32,6 +32,7 @@ from tubewatch.scan.protocol import (
     AckFrame,
     ErrorCode,
     ErrorFrame,
+    Frame,
     ProtocolError,
     ResumeFrame,
     RunHeader,
@@ -45,7 +46,9 @@ from tubewatch.scan.protocol import encode_run as encode_run  # the frames this 
 from tubewatch.scan.types import Odometry, ProgressFn, ScanLine, no_progress
 
 if TYPE_CHECKING:  # imported where used: replaying a bag needs no simulator, and back
-    from tubewatch.simulate import SimulatedRun
+    from websockets.asyncio.client import ClientConnection
+
+    from tubewatch.simulate import Change, MoverParams, SceneParams, SensorParams, SimulatedRun
 
 DEFAULT_STREAM_PATH = "/api/v1/stream/mover"
 """Where the server's WebSocket route listens when --server names only the host."""
@@ -163,7 +166,7 @@ class _Client:
         self.acked_event.set()
         self.on_progress(min(1.0, self.acked / self.plan.end_sequence), "stream")
 
-    async def session(self, ws: Any) -> None:
+    async def session(self, ws: ClientConnection) -> None:
         """One connection: header, RESUME, then send and receive until the run is stored."""
         await ws.send(self.header_bytes)
         reply = await self._recv_frame(ws, "RESUME")
@@ -189,7 +192,7 @@ class _Client:
                 task.cancel()
             await asyncio.gather(sender, receiver, return_exceptions=True)
 
-    async def _recv_frame(self, ws: Any, expecting: str) -> Any:
+    async def _recv_frame(self, ws: ClientConnection, expecting: str) -> Frame:
         try:
             data = await asyncio.wait_for(ws.recv(), self.ack_timeout_s)
         except TimeoutError:
@@ -206,14 +209,14 @@ class _Client:
             raise StreamError(frame.message, frame.code)
         return frame
 
-    async def _receive_acks(self, ws: Any) -> None:
+    async def _receive_acks(self, ws: ClientConnection) -> None:
         while not self.done:
             frame = await self._recv_frame(ws, "ACK")
             if not isinstance(frame, AckFrame):
                 raise StreamError(f"server sent {type(frame).__name__} in the middle of a run")
             self.record_ack(frame.last_stored_sequence, resume=False)
 
-    async def _send_all(self, ws: Any, first: int) -> None:
+    async def _send_all(self, ws: ClientConnection, first: int) -> None:
         sequence = first
         # Resend what the server lost, straight from the buffer.
         for buffered_sequence, frame in list(self.buffer):
@@ -231,7 +234,7 @@ class _Client:
             await self._send(ws, frame)
             sequence += 1
 
-    async def _send(self, ws: Any, frame: bytes) -> None:
+    async def _send(self, ws: ClientConnection, frame: bytes) -> None:
         await ws.send(frame)
         self.frames_sent += 1
         self.bytes_sent += len(frame)
@@ -414,11 +417,11 @@ async def stream_simulated(
     token: str,
     tube_id: str,
     *,
-    scene: Any = None,
-    sensor: Any = None,
-    mover: Any = None,
+    scene: SceneParams | None = None,
+    sensor: SensorParams | None = None,
+    mover: MoverParams | None = None,
     seed: int = 0,
-    changes: Sequence[Any] = (),
+    changes: Sequence[Change] = (),
     run_id: str | None = None,
     **stream_options: Any,
 ) -> StreamResult:
@@ -557,7 +560,7 @@ def _options(args: MoverOptions | Sequence[str] | Mapping[str, Any] | Any) -> Mo
     return MoverOptions.model_validate(vars(args))
 
 
-def simulated_mover(length_m: float, speed_mps: float, start_time_s: float = 0.0) -> Any:
+def simulated_mover(length_m: float, speed_mps: float, start_time_s: float = 0.0) -> MoverParams:
     """The mover of a simulated run over a scene of ``length_m``: from
     SIMULATED_RUN_MARGIN_M before it to as far beyond it."""
     from tubewatch.simulate import MoverParams
