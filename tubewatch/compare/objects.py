@@ -15,6 +15,8 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 from scipy import ndimage
 
+from tubewatch.scan.types import Vector3, as_vector3
+
 AnomalyKind = Literal["appeared", "missing", "displaced", "intrusion"]
 """appeared: new in the comparison; missing: gone from it; displaced: moved (a pair of both, or
 one end whose cross-section is still beside it); intrusion: inside the vehicle envelope."""
@@ -68,16 +70,16 @@ class Anomaly:
 
     id: int
     kind: AnomalyKind
-    centroid: tuple[float, float, float]
-    bbox_min: tuple[float, float, float]
-    bbox_max: tuple[float, float, float]
+    centroid: Vector3
+    bbox_min: Vector3
+    bbox_max: Vector3
     chainage_m: float
     max_deviation_m: float
     mean_deviation_m: float
     n_points: int
     severity: Severity
     in_envelope: bool = False
-    displacement_m: tuple[float, float, float] | None = None
+    displacement_m: Vector3 | None = None
     n_points_comparison: int = 0
     n_points_reference: int = 0
     notes: tuple[str, ...] = field(default_factory=tuple)
@@ -245,12 +247,14 @@ def build_anomalies(
         dev = np.concatenate([g.deviation for g in parts])
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         # The object's place: where it is now if it appeared or moved, where it was if missing.
-        centre = (a or m).points.mean(axis=0)  # type: ignore[union-attr]
+        here = a if a is not None else m
+        assert here is not None
+        centre = here.points.mean(axis=0)
         env = bool(a_id is not None and env_cmp[comparison_groups.labels == a_id].any())
         max_dev = float(dev.max()) if len(dev) else 0.0
         disp = None
         if a is not None and m is not None:
-            disp = tuple(float(v) for v in a.points.mean(axis=0) - m.points.mean(axis=0))
+            disp = as_vector3(a.points.mean(axis=0) - m.points.mean(axis=0))
             max_dev = max(max_dev, float(np.linalg.norm(disp)))
         aid = len(anomalies)
         if a_id is not None:
@@ -261,16 +265,16 @@ def build_anomalies(
             Anomaly(
                 id=aid,
                 kind=kind,
-                centroid=tuple(float(v) for v in centre),  # type: ignore[arg-type]
-                bbox_min=tuple(float(v) for v in lo),  # type: ignore[arg-type]
-                bbox_max=tuple(float(v) for v in hi),  # type: ignore[arg-type]
+                centroid=as_vector3(centre),
+                bbox_min=as_vector3(lo),
+                bbox_max=as_vector3(hi),
                 chainage_m=float(chainage_origin_m + centre[0]),
                 max_deviation_m=max_dev,
                 mean_deviation_m=float(dev.mean()) if len(dev) else 0.0,
                 n_points=int(len(pts)),
                 severity=_severity(max_dev, hi - lo, env, params),
                 in_envelope=env,
-                displacement_m=disp,  # type: ignore[arg-type]
+                displacement_m=disp,
                 n_points_comparison=int(len(a.points)) if a is not None else 0,
                 n_points_reference=int(len(m.points)) if m is not None else 0,
             )

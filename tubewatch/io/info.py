@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from tubewatch.scan.types import PointCloud
+from tubewatch.scan.types import PointCloud, Vector3, as_vector3
 
 
 @dataclass(frozen=True)
@@ -25,8 +25,8 @@ class CloudInfo:
     points: int
     finite_points: int
     fields: list[str]
-    bbox_min: tuple[float, float, float] | None
-    bbox_max: tuple[float, float, float] | None
+    bbox_min: Vector3 | None
+    bbox_max: Vector3 | None
     format: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -40,7 +40,7 @@ class CloudInfo:
         }
 
     def __str__(self) -> str:
-        def triple(v: tuple[float, float, float] | None) -> str:
+        def triple(v: Vector3 | None) -> str:
             return "-" if v is None else "  ".join(f"{c:.4f}" for c in v) + " m"
 
         lines = [
@@ -58,12 +58,12 @@ def summarise(cloud: PointCloud, fields: list[str], format: str | None) -> Cloud
     """CloudInfo of ``cloud`` with the given field names and format."""
     mask = cloud.finite_mask
     finite = int(mask.sum())
-    lo = hi = None
+    lo: Vector3 | None = None
+    hi: Vector3 | None = None
     if finite:
         absolute = cloud.points[mask].astype(np.float64) + cloud.origin
-        lo = tuple(float(v) for v in absolute.min(axis=0))
-        hi = tuple(float(v) for v in absolute.max(axis=0))
-    return CloudInfo(len(cloud), finite, list(fields), lo, hi, format)  # type: ignore[arg-type]
+        lo, hi = as_vector3(absolute.min(axis=0)), as_vector3(absolute.max(axis=0))
+    return CloudInfo(len(cloud), finite, list(fields), lo, hi, format)
 
 
 def describe_cloud(cloud: PointCloud) -> CloudInfo:

@@ -136,6 +136,6 @@ def write_npz(path: str | os.PathLike[str], cloud: PointCloud) -> None:
         arrays[FIELD_PREFIX + name] = np.ascontiguousarray(values)
 
     def write(f: BinaryIO) -> None:
-        np.savez(f, **arrays)  # type: ignore[arg-type]
+        np.savez(f, **arrays)  # type: ignore[arg-type]  # numpy's stub: **arrays may bind allow_pickle
 
     atomic_write(Path(path), write)

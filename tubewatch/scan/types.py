@@ -55,6 +55,14 @@ def check_rigid(value: Matrix4) -> Matrix4:
 RigidMatrix4 = Annotated[Matrix4, AfterValidator(check_rigid)]
 """A :data:`Matrix4` that pydantic checks with :func:`check_rigid` (mounts, run headers)."""
 
+Vector3 = tuple[float, float, float]
+"""A point or extent (x, y, z), metres, as results and JSON hold it."""
+
+
+def as_vector3(v: NDArray[np.floating]) -> Vector3:
+    """The (3,) array ``v`` as a :data:`Vector3` of Python floats."""
+    return (float(v[0]), float(v[1]), float(v[2]))
+
 
 @dataclass(frozen=True, eq=False)
 class PointCloud:
