@@ -28,7 +28,6 @@ from apps.conventions import (
 
 if TYPE_CHECKING:  # imported where used, so the commands start fast
     from tubewatch.compare.pipeline import ComparisonResult, PipelineParams
-    from tubewatch.io.viewer import ViewerArtefact
     from tubewatch.scan.geometry import ScannerGeometry
 
 __all__ = ["build_parser", "format_summary", "main", "progress_bar"]
@@ -144,7 +143,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             from tubewatch.io.export import write_comparison
 
             write_comparison(
-                out, comparison_artefact(result), {a.id: a.kind for a in result.anomalies}
+                out,
+                result.viewer_artefact(float(result.reference_origin[0])),
+                {a.id: a.kind for a in result.anomalies},
             )
     if not targets or args.verbose:
         # With JSON on stdout, the summary goes to stderr so stdout stays one JSON document.
@@ -152,23 +153,6 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if args.fail_on_anomaly and result.anomalies:
         return Exit.ANOMALIES
     return Exit.OK
-
-
-def comparison_artefact(result: ComparisonResult) -> ViewerArtefact:
-    """A core result as the artefact the exports and the viewer read (segment frame)."""
-    from tubewatch.io.viewer import ViewerArtefact
-
-    return ViewerArtefact(
-        reference_points=result.reference_points,
-        comparison_points=result.aligned_comparison.points,
-        reference_deviation_m=result.reference_deviation_m,
-        comparison_deviation_m=result.comparison_deviation_m,
-        reference_labels=result.reference_labels,
-        comparison_labels=result.comparison_labels,
-        origin=result.reference_origin,
-        T_reference_comparison=result.registration.T_reference_comparison,
-        chainage_start_m=float(result.reference_origin[0]),
-    )
 
 
 def format_summary(result: ComparisonResult) -> str:

@@ -31,7 +31,6 @@ from backend.models import Anomaly, Artefact, Comparison, Scan, Segment, utcnow
 from backend.services.chainage import file_to_tube_m
 from backend.services.history import track_comparison
 from tubewatch.io.decision import DecisionArtefact
-from tubewatch.io.viewer import ViewerArtefact
 from tubewatch.scan.geometry import ScannerGeometry
 
 if TYPE_CHECKING:  # the pipeline is imported when a job runs, not when the worker starts
@@ -183,20 +182,6 @@ def _dumped(geometry: ScannerGeometry | None) -> dict[str, Any] | None:
     return None if geometry is None else _finite_or_none(geometry.model_dump(mode="json"))
 
 
-def _viewer_artefact(result: ComparisonResult, chainage_start_m: float) -> ViewerArtefact:
-    return ViewerArtefact(
-        reference_points=result.reference_points,
-        comparison_points=result.aligned_comparison.points,
-        reference_deviation_m=result.reference_deviation_m,
-        comparison_deviation_m=result.comparison_deviation_m,
-        reference_labels=result.reference_labels,
-        comparison_labels=result.comparison_labels,
-        origin=result.reference_origin,
-        T_reference_comparison=result.registration.T_reference_comparison,
-        chainage_start_m=chainage_start_m,
-    )
-
-
 def _decision_artefact(result: ComparisonResult) -> DecisionArtefact:
     """Per point, changed or not and the tolerance it was held to (the pictures' measures)."""
     changes = result.changes
@@ -306,7 +291,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
             on_progress=lambda f, s: on_progress(LOAD_END + (PIPELINE_END - LOAD_END) * f, s),
         )
         on_progress(PIPELINE_END, "store")
-        artefact = _viewer_artefact(result, segment.chainage_start_m)
+        artefact = result.viewer_artefact(segment.chainage_start_m)
         viewer = ctx.storage.write("artefacts", ".npz", artefact.write)
         decision = ctx.storage.write("artefacts", ".npz", _decision_artefact(result).write)
         tube_json = _finite_or_none(result.tube.to_json_dict())

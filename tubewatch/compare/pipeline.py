@@ -39,6 +39,7 @@ from tubewatch.compare.tube import (
     envelope_intrusions,
     min_clearance,
 )
+from tubewatch.io.viewer import ViewerArtefact
 from tubewatch.scan.axis_estimate import estimate_geometry
 from tubewatch.scan.geometry import ScannerGeometry
 from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
@@ -110,6 +111,21 @@ class ComparisonResult:
     reference_geometry: ScannerGeometry | None = None
     comparison_geometry: ScannerGeometry | None = None
     """Each scan's scanner geometry as used (the comparison's in its own frame)."""
+
+    def viewer_artefact(self, chainage_start_m: float) -> ViewerArtefact:
+        """This result as the viewer and the exports read it (segment frame); chainage_start_m
+        is the segment's start in the tube."""
+        return ViewerArtefact(
+            reference_points=self.reference_points,
+            comparison_points=self.aligned_comparison.points,
+            reference_deviation_m=self.reference_deviation_m,
+            comparison_deviation_m=self.comparison_deviation_m,
+            reference_labels=self.reference_labels,
+            comparison_labels=self.comparison_labels,
+            origin=self.reference_origin,
+            T_reference_comparison=self.registration.T_reference_comparison,
+            chainage_start_m=chainage_start_m,
+        )
 
     def to_json_dict(self) -> ComparisonJSON:
         """The ``tubewatch compare --json`` contract."""
