@@ -28,6 +28,7 @@ def fpfh_ransac(
     ) -> tuple[o3d.geometry.PointCloud, o3d.pipelines.registration.Feature]:
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(v)
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * v, max_nn=30))
+        # open3d's stub makes the optional ``indices`` argument required, hence the ignore.
         feat = reg.compute_fpfh_feature(  # type: ignore[call-arg]
             pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100)
         )
