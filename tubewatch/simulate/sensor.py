@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +27,9 @@ from tubewatch.scan.assemble import AssembleParams, MountParams
 from tubewatch.scan.types import Odometry, PointCloud, ProgressFn, ScanLine, no_progress
 from tubewatch.simulate.mover import MoverParams, TrueTrajectory, make_odometry, make_trajectory
 from tubewatch.simulate.scenes import Change, Part, SceneParams, apply_changes, scene_parts
+
+if TYPE_CHECKING:  # Open3D is imported inside the function that ray-casts
+    import open3d as o3d
 
 DEFAULT_MOUNT = MountParams(translation_m=(0.0, 0.0, 1.5), rpy_deg=(180.0, 0.0, 0.0))
 
@@ -299,7 +302,7 @@ _SUB_RAYS = np.array([(0.0, 0.0), (0.5, 0.0), (-0.5, 0.0), (0.0, 0.5), (0.0, -0.
 
 
 def _cast_divergent(
-    raycaster: Any,
+    raycaster: o3d.t.geometry.RaycastingScene,
     origin: NDArray[np.float64],
     direction: NDArray[np.float64],
     traj: TrueTrajectory,
