@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import sqlalchemy as sa
@@ -49,6 +49,12 @@ class TransientError(Exception):
 
 
 TRANSIENT = (sa.exc.OperationalError, sa.exc.InterfaceError, sa.exc.TimeoutError)
+
+
+def rows_matched(result: sa.Result[Any]) -> int:
+    """How many rows an UPDATE matched. Session.execute is typed as returning a Result; for an
+    UPDATE it is a CursorResult, which holds the count."""
+    return cast("sa.CursorResult[Any]", result).rowcount
 
 
 @dataclass(frozen=True)
@@ -93,7 +99,7 @@ def claim(ctx: ServiceContext, comparison_id: int, owner: str, *, force: bool = 
             )
             .execution_options(synchronize_session=False)
         )
-        if result.rowcount == 1:  # type: ignore[attr-defined]
+        if rows_matched(result) == 1:
             return "claimed"
         status = session.scalar(sa.select(Comparison.status).where(Comparison.id == comparison_id))
     return status or "missing"
@@ -380,7 +386,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
                 error=None,
             )
         )
-        if mine.rowcount != 1:  # type: ignore[attr-defined]
+        if rows_matched(mine) != 1:
             # Another run took the job over (our heartbeat went stale); its results count.
             session.rollback()
             log.warning("comparison %s: claim lost before storing, results dropped", comparison_id)
@@ -420,7 +426,7 @@ def _fail(ctx: ServiceContext, comparison_id: int, owner: str, reason: str) -> O
             .where(Comparison.id == comparison_id, Comparison.owner == owner)
             .values(status="failed", stage="failed", error=reason, finished_at=utcnow())
         )
-        if failed.rowcount == 1:  # type: ignore[attr-defined]
+        if rows_matched(failed) == 1:
             messages = on_comparison_failed(session, comparison_id, reason, ctx.settings.public_url)
     return Outcome("failed", reason, tuple(messages))
 
@@ -447,7 +453,7 @@ def mark_failed(ctx: ServiceContext, comparison_id: int, reason: str) -> None:
                 .where(Comparison.id == comparison_id, Comparison.status.in_(("queued", "running")))
                 .values(status="failed", stage="failed", error=reason, finished_at=utcnow())
             )
-            if failed.rowcount == 1:  # type: ignore[attr-defined]
+            if rows_matched(failed) == 1:
                 # Sent by the webhook sweep (this path has no task to hand them to).
                 on_comparison_failed(session, comparison_id, reason, ctx.settings.public_url)
     except Exception:

@@ -36,7 +36,7 @@ from backend.alarms.webhooks.ssrf import Resolver, system_resolver
 from backend.core.context import ServiceContext
 from backend.core.settings import Settings
 from backend.models import UTCDateTime, utcnow
-from worker.comparison import owner_name
+from worker.comparison import owner_name, rows_matched
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +137,7 @@ def attempt(
             )
             .execution_options(synchronize_session=False)
         )
-        if claimed.rowcount != 1:  # type: ignore[attr-defined]
+        if rows_matched(claimed) != 1:
             return AttemptResult("skipped")
         message = session.get(WebhookMessage, message_id)
         assert message is not None
@@ -204,7 +204,7 @@ def _record(
             .values(**values)
             .execution_options(synchronize_session=False)
         )
-        if mine.rowcount != 1:  # type: ignore[attr-defined]
+        if rows_matched(mine) != 1:
             log.warning("webhook message %s: lock lost before recording", message_id)
         if outcome is DeliveryOutcome.DISABLED:
             # 410 Gone: the receiver wants no more; nothing else is sent to it.

@@ -20,7 +20,7 @@ import sqlalchemy as sa
 from backend.alarms.rules import on_comparison_failed
 from backend.core.context import ServiceContext
 from backend.models import Comparison, WorkerHeartbeat, utcnow
-from worker.comparison import MAX_ATTEMPTS, over_budget_reason
+from worker.comparison import MAX_ATTEMPTS, over_budget_reason, rows_matched
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ def fail_over_budget(ctx: ServiceContext) -> list[int]:
                 .where(Comparison.id == comparison_id, Comparison.status == "running")
                 .values(status="failed", stage="failed", error=reason, finished_at=utcnow())
             )
-            if failed.rowcount == 1:  # type: ignore[attr-defined]
+            if rows_matched(failed) == 1:
                 on_comparison_failed(session, comparison_id, reason, settings.public_url)
     if ids:
         log.warning("comparisons %s ran past their time budget: failed", ids)
