@@ -151,6 +151,23 @@ class _Group:
         return self.points.min(axis=0), self.points.max(axis=0)
 
 
+def _groups_of(
+    kind: AnomalyKind,
+    points: NDArray[np.float64],
+    deviation_m: NDArray[np.floating],
+    grouping: Grouping,
+) -> list[_Group]:
+    """One _Group per group of ``grouping``: its points and their |deviation| (NaN as 0)."""
+    return [
+        _Group(
+            kind,
+            points[grouping.labels == g],
+            np.abs(np.nan_to_num(deviation_m[grouping.labels == g], nan=0.0)),
+        )
+        for g in range(grouping.n_groups)
+    ]
+
+
 def _box_gap(a: _Group, b: _Group) -> float:
     amin, amax = a.bbox
     bmin, bmax = b.bbox
@@ -180,22 +197,8 @@ def build_anomalies(
     """
     cmp = np.asarray(comparison_points, dtype=np.float64)
     ref = np.asarray(reference_points, dtype=np.float64)
-    appeared = [
-        _Group(
-            "appeared",
-            cmp[comparison_groups.labels == g],
-            np.abs(np.nan_to_num(comparison_deviation_m[comparison_groups.labels == g], nan=0.0)),
-        )
-        for g in range(comparison_groups.n_groups)
-    ]
-    missing = [
-        _Group(
-            "missing",
-            ref[reference_groups.labels == g],
-            np.abs(np.nan_to_num(reference_deviation_m[reference_groups.labels == g], nan=0.0)),
-        )
-        for g in range(reference_groups.n_groups)
-    ]
+    appeared = _groups_of("appeared", cmp, comparison_deviation_m, comparison_groups)
+    missing = _groups_of("missing", ref, reference_deviation_m, reference_groups)
 
     # Groups come down to ``min_partner_points``; only those of ``min_points`` stand alone,
     # and with sparse lines only those seen on two lines.
