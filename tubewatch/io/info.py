@@ -3,11 +3,21 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TypedDict
 
 import numpy as np
 
 from tubewatch.scan.types import PointCloud, Vector3, as_vector3
+
+
+class CloudInfoJSON(TypedDict):
+    """``tubewatch info --json``: :meth:`CloudInfo.to_dict`."""
+
+    points: int
+    finite_points: int
+    fields: list[str]
+    bbox_min: list[float] | None
+    bbox_max: list[float] | None
 
 
 @dataclass(frozen=True)
@@ -29,7 +39,7 @@ class CloudInfo:
     bbox_max: Vector3 | None
     format: str | None = None
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> CloudInfoJSON:
         """Exactly {"points", "finite_points", "fields", "bbox_min", "bbox_max"}, JSON-ready."""
         return {
             "points": self.points,
