@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import sqlalchemy as sa
@@ -31,8 +31,11 @@ from backend.models import Anomaly, Artefact, Comparison, Scan, Segment, utcnow
 from backend.services.chainage import file_to_tube_m
 from backend.services.history import track_comparison
 from tubewatch.io.decision import DecisionArtefact
-from tubewatch.io.viewer import ViewerArtefact
 from tubewatch.scan.geometry import ScannerGeometry
+
+if TYPE_CHECKING:  # the pipeline is imported when a job runs, not when the worker starts
+    from tubewatch.compare.pipeline import ComparisonResult, PipelineParams
+    from tubewatch.scan.types import PointCloud
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +49,12 @@ class TransientError(Exception):
 
 
 TRANSIENT = (sa.exc.OperationalError, sa.exc.InterfaceError, sa.exc.TimeoutError)
+
+
+def rows_matched(result: sa.Result[Any]) -> int:
+    """How many rows an UPDATE matched. Session.execute is typed as returning a Result; for an
+    UPDATE it is a CursorResult, which holds the count."""
+    return cast("sa.CursorResult[Any]", result).rowcount
 
 
 @dataclass(frozen=True)
@@ -90,7 +99,7 @@ def claim(ctx: ServiceContext, comparison_id: int, owner: str, *, force: bool = 
             )
             .execution_options(synchronize_session=False)
         )
-        if result.rowcount == 1:  # type: ignore[attr-defined]
+        if rows_matched(result) == 1:
             return "claimed"
         status = session.scalar(sa.select(Comparison.status).where(Comparison.id == comparison_id))
     return status or "missing"
@@ -154,7 +163,7 @@ def progress_writer(
     return on_progress
 
 
-def _load_scan(ctx: ServiceContext, scan_id: int, path: str, sha256: str) -> Any:
+def _load_scan(ctx: ServiceContext, scan_id: int, path: str, sha256: str) -> PointCloud:
     from tubewatch.io import read_point_cloud
 
     absolute = ctx.storage.absolute(path)
@@ -179,21 +188,7 @@ def _dumped(geometry: ScannerGeometry | None) -> dict[str, Any] | None:
     return None if geometry is None else _finite_or_none(geometry.model_dump(mode="json"))
 
 
-def _viewer_artefact(result: Any, chainage_start_m: float) -> ViewerArtefact:
-    return ViewerArtefact(
-        reference_points=result.reference_points,
-        comparison_points=result.aligned_comparison.points,
-        reference_deviation_m=result.reference_deviation_m,
-        comparison_deviation_m=result.comparison_deviation_m,
-        reference_labels=result.reference_labels,
-        comparison_labels=result.comparison_labels,
-        origin=result.reference_origin,
-        T_reference_comparison=result.registration.T_reference_comparison,
-        chainage_start_m=chainage_start_m,
-    )
-
-
-def _decision_artefact(result: Any) -> DecisionArtefact:
+def _decision_artefact(result: ComparisonResult) -> DecisionArtefact:
     """Per point, changed or not and the tolerance it was held to (the pictures' measures)."""
     changes = result.changes
     return DecisionArtefact(
@@ -204,7 +199,7 @@ def _decision_artefact(result: Any) -> DecisionArtefact:
     )
 
 
-def _scan_tube_summary(result: Any, params: Any) -> dict[str, Any]:
+def _scan_tube_summary(result: ComparisonResult, params: PipelineParams) -> dict[str, Any]:
     """The tube as the comparison scan saw it (the core measures the reference's): the same
     analysis on the aligned comparison, so the geometry can be followed run by run."""
     from tubewatch.compare.tube import analyse_tube
@@ -214,7 +209,7 @@ def _scan_tube_summary(result: Any, params: Any) -> dict[str, Any]:
         params.tube,
         chainage_origin_m=float(result.reference_origin[0]),
     )
-    summary: dict[str, Any] = profile.summary()
+    summary = profile.summary()
     summary["min_clearance_m"] = result.tube.min_clearance_m
     return dict(_finite_or_none(summary))
 
@@ -302,7 +297,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
             on_progress=lambda f, s: on_progress(LOAD_END + (PIPELINE_END - LOAD_END) * f, s),
         )
         on_progress(PIPELINE_END, "store")
-        artefact = _viewer_artefact(result, segment.chainage_start_m)
+        artefact = result.viewer_artefact(segment.chainage_start_m)
         viewer = ctx.storage.write("artefacts", ".npz", artefact.write)
         decision = ctx.storage.write("artefacts", ".npz", _decision_artefact(result).write)
         tube_json = _finite_or_none(result.tube.to_json_dict())
@@ -391,7 +386,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
                 error=None,
             )
         )
-        if mine.rowcount != 1:  # type: ignore[attr-defined]
+        if rows_matched(mine) != 1:
             # Another run took the job over (our heartbeat went stale); its results count.
             session.rollback()
             log.warning("comparison %s: claim lost before storing, results dropped", comparison_id)
@@ -431,7 +426,7 @@ def _fail(ctx: ServiceContext, comparison_id: int, owner: str, reason: str) -> O
             .where(Comparison.id == comparison_id, Comparison.owner == owner)
             .values(status="failed", stage="failed", error=reason, finished_at=utcnow())
         )
-        if failed.rowcount == 1:  # type: ignore[attr-defined]
+        if rows_matched(failed) == 1:
             messages = on_comparison_failed(session, comparison_id, reason, ctx.settings.public_url)
     return Outcome("failed", reason, tuple(messages))
 
@@ -458,7 +453,7 @@ def mark_failed(ctx: ServiceContext, comparison_id: int, reason: str) -> None:
                 .where(Comparison.id == comparison_id, Comparison.status.in_(("queued", "running")))
                 .values(status="failed", stage="failed", error=reason, finished_at=utcnow())
             )
-            if failed.rowcount == 1:  # type: ignore[attr-defined]
+            if rows_matched(failed) == 1:
                 # Sent by the webhook sweep (this path has no task to hand them to).
                 on_comparison_failed(session, comparison_id, reason, ctx.settings.public_url)
     except Exception:

@@ -8,12 +8,14 @@ group close to each other are one object that moved: kind "displaced".
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 from scipy import ndimage
+
+from tubewatch.scan.types import Vector3, as_vector3
 
 AnomalyKind = Literal["appeared", "missing", "displaced", "intrusion"]
 """appeared: new in the comparison; missing: gone from it; displaced: moved (a pair of both, or
@@ -46,6 +48,25 @@ class ObjectParams(BaseModel):
     severity_medium_m: float = 0.05
 
 
+class AnomalyJSON(TypedDict):
+    """:meth:`Anomaly.to_json_dict`: one entry of a comparison's ``anomalies`` (metres)."""
+
+    id: int
+    kind: AnomalyKind
+    centroid: list[float]
+    bbox_min: list[float]
+    bbox_max: list[float]
+    chainage_m: float
+    max_deviation_m: float
+    mean_deviation_m: float
+    n_points: int
+    severity: Severity
+    in_envelope: bool
+    displacement_m: list[float] | None
+    n_points_comparison: int
+    n_points_reference: int
+
+
 @dataclass(frozen=True)
 class Anomaly:
     """One anomaly. Coordinates are metres in the reference cloud's local frame; ``chainage_m``
@@ -53,21 +74,21 @@ class Anomaly:
 
     id: int
     kind: AnomalyKind
-    centroid: tuple[float, float, float]
-    bbox_min: tuple[float, float, float]
-    bbox_max: tuple[float, float, float]
+    centroid: Vector3
+    bbox_min: Vector3
+    bbox_max: Vector3
     chainage_m: float
     max_deviation_m: float
     mean_deviation_m: float
     n_points: int
     severity: Severity
     in_envelope: bool = False
-    displacement_m: tuple[float, float, float] | None = None
+    displacement_m: Vector3 | None = None
     n_points_comparison: int = 0
     n_points_reference: int = 0
     notes: tuple[str, ...] = field(default_factory=tuple)
 
-    def to_json_dict(self) -> dict:
+    def to_json_dict(self) -> AnomalyJSON:
         return {
             "id": self.id,
             "kind": self.kind,
@@ -139,6 +160,23 @@ class _Group:
         return self.points.min(axis=0), self.points.max(axis=0)
 
 
+def _groups_of(
+    kind: AnomalyKind,
+    points: NDArray[np.float64],
+    deviation_m: NDArray[np.floating],
+    grouping: Grouping,
+) -> list[_Group]:
+    """One _Group per group of ``grouping``: its points and their |deviation| (NaN as 0)."""
+    return [
+        _Group(
+            kind,
+            points[grouping.labels == g],
+            np.abs(np.nan_to_num(deviation_m[grouping.labels == g], nan=0.0)),
+        )
+        for g in range(grouping.n_groups)
+    ]
+
+
 def _box_gap(a: _Group, b: _Group) -> float:
     amin, amax = a.bbox
     bmin, bmax = b.bbox
@@ -168,22 +206,8 @@ def build_anomalies(
     """
     cmp = np.asarray(comparison_points, dtype=np.float64)
     ref = np.asarray(reference_points, dtype=np.float64)
-    appeared = [
-        _Group(
-            "appeared",
-            cmp[comparison_groups.labels == g],
-            np.abs(np.nan_to_num(comparison_deviation_m[comparison_groups.labels == g], nan=0.0)),
-        )
-        for g in range(comparison_groups.n_groups)
-    ]
-    missing = [
-        _Group(
-            "missing",
-            ref[reference_groups.labels == g],
-            np.abs(np.nan_to_num(reference_deviation_m[reference_groups.labels == g], nan=0.0)),
-        )
-        for g in range(reference_groups.n_groups)
-    ]
+    appeared = _groups_of("appeared", cmp, comparison_deviation_m, comparison_groups)
+    missing = _groups_of("missing", ref, reference_deviation_m, reference_groups)
 
     # Groups come down to ``min_partner_points``; only those of ``min_points`` stand alone,
     # and with sparse lines only those seen on two lines.
@@ -235,12 +259,14 @@ def build_anomalies(
         dev = np.concatenate([g.deviation for g in parts])
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         # The object's place: where it is now if it appeared or moved, where it was if missing.
-        centre = (a or m).points.mean(axis=0)  # type: ignore[union-attr]
+        here = a if a is not None else m
+        assert here is not None
+        centre = here.points.mean(axis=0)
         env = bool(a_id is not None and env_cmp[comparison_groups.labels == a_id].any())
         max_dev = float(dev.max()) if len(dev) else 0.0
         disp = None
         if a is not None and m is not None:
-            disp = tuple(float(v) for v in a.points.mean(axis=0) - m.points.mean(axis=0))
+            disp = as_vector3(a.points.mean(axis=0) - m.points.mean(axis=0))
             max_dev = max(max_dev, float(np.linalg.norm(disp)))
         aid = len(anomalies)
         if a_id is not None:
@@ -251,16 +277,16 @@ def build_anomalies(
             Anomaly(
                 id=aid,
                 kind=kind,
-                centroid=tuple(float(v) for v in centre),  # type: ignore[arg-type]
-                bbox_min=tuple(float(v) for v in lo),  # type: ignore[arg-type]
-                bbox_max=tuple(float(v) for v in hi),  # type: ignore[arg-type]
+                centroid=as_vector3(centre),
+                bbox_min=as_vector3(lo),
+                bbox_max=as_vector3(hi),
                 chainage_m=float(chainage_origin_m + centre[0]),
                 max_deviation_m=max_dev,
                 mean_deviation_m=float(dev.mean()) if len(dev) else 0.0,
                 n_points=int(len(pts)),
                 severity=_severity(max_dev, hi - lo, env, params),
                 in_envelope=env,
-                displacement_m=disp,  # type: ignore[arg-type]
+                displacement_m=disp,
                 n_points_comparison=int(len(a.points)) if a is not None else 0,
                 n_points_reference=int(len(m.points)) if m is not None else 0,
             )

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
+from typing import Any, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,12 +18,14 @@ from pydantic import BaseModel, ConfigDict
 from tubewatch.compare.detect import ChangeResult, DetectionParams, detect_changes
 from tubewatch.compare.objects import (
     Anomaly,
+    AnomalyJSON,
     ObjectParams,
     add_envelope_intrusions,
     build_anomalies,
     group_points,
 )
 from tubewatch.compare.register import (
+    RegistrationJSON,
     RegistrationParams,
     RegistrationResult,
     register,
@@ -31,10 +34,12 @@ from tubewatch.compare.scan_model import ScanModel
 from tubewatch.compare.tube import (
     TubeParams,
     TubeProfile,
+    TubeProfileJSON,
     analyse_tube,
     envelope_intrusions,
     min_clearance,
 )
+from tubewatch.io.viewer import ViewerArtefact
 from tubewatch.scan.axis_estimate import estimate_geometry
 from tubewatch.scan.geometry import ScannerGeometry
 from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
@@ -54,6 +59,28 @@ class PipelineParams(BaseModel):
     def with_threshold(self, threshold_m: float) -> PipelineParams:
         det = self.detection.model_copy(update={"threshold_m": threshold_m})
         return self.model_copy(update={"threshold_m": threshold_m, "detection": det})
+
+
+class GeometryJSON(TypedDict):
+    """Each scan's :class:`ScannerGeometry` as used, dumped as JSON (None: not known)."""
+
+    reference: dict[str, Any] | None
+    comparison: dict[str, Any] | None
+
+
+class ComparisonJSON(TypedDict):
+    """The ``tubewatch compare --json`` contract: :meth:`ComparisonResult.to_json_dict`."""
+
+    registration: RegistrationJSON
+    anomalies: list[AnomalyJSON]
+    tube: TubeProfileJSON
+    timings_s: dict[str, float]
+    params: dict[str, Any]
+    """:class:`PipelineParams` dumped as JSON."""
+    reference_origin: list[float]
+    noise_sigma_m: float
+    unconfirmed_changes: int
+    geometry: GeometryJSON
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,7 +112,22 @@ class ComparisonResult:
     comparison_geometry: ScannerGeometry | None = None
     """Each scan's scanner geometry as used (the comparison's in its own frame)."""
 
-    def to_json_dict(self) -> dict:
+    def viewer_artefact(self, chainage_start_m: float) -> ViewerArtefact:
+        """This result as the viewer and the exports read it (segment frame); chainage_start_m
+        is the segment's start in the tube."""
+        return ViewerArtefact(
+            reference_points=self.reference_points,
+            comparison_points=self.aligned_comparison.points,
+            reference_deviation_m=self.reference_deviation_m,
+            comparison_deviation_m=self.comparison_deviation_m,
+            reference_labels=self.reference_labels,
+            comparison_labels=self.comparison_labels,
+            origin=self.reference_origin,
+            T_reference_comparison=self.registration.T_reference_comparison,
+            chainage_start_m=chainage_start_m,
+        )
+
+    def to_json_dict(self) -> ComparisonJSON:
         """The ``tubewatch compare --json`` contract."""
         return {
             "registration": self.registration.to_json_dict(),
@@ -103,7 +145,7 @@ class ComparisonResult:
         }
 
 
-def _geometry_json(geometry: ScannerGeometry | None) -> dict | None:
+def _geometry_json(geometry: ScannerGeometry | None) -> dict[str, Any] | None:
     return None if geometry is None else geometry.model_dump(mode="json")
 
 

@@ -155,7 +155,9 @@ def unpack_rgb(packed: NDArray[Any]) -> NDArray[np.uint8]:
     return rgb
 
 
-def pack_rgb(rgb: NDArray[np.uint8], alpha: NDArray[np.uint8] | None = None) -> NDArray[np.uint32]:
+def pack_rgb(
+    rgb: NDArray[np.uint8], alpha: NDArray[np.generic] | None = None
+) -> NDArray[np.uint32]:
     """(N, 3) uint8 colours (and optional (N,) alpha) to PCL's packed uint32 a<<24|r<<16|g<<8|b."""
     c = rgb.astype(np.uint32)
     packed: NDArray[Any] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
@@ -236,6 +238,16 @@ def atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def read_head(f: BinaryIO, kind: str) -> tuple[bytes, int]:
+    """The first HEADER_LIMIT_BYTES of an open file (where its header must end) and the file's
+    size in bytes; an empty file is refused, naming its ``kind`` ("PCD", "PLY")."""
+    file_size = os.fstat(f.fileno()).st_size
+    head = f.read(HEADER_LIMIT_BYTES)
+    if not head:
+        raise PointCloudFormatError(f"{kind} file is empty")
+    return head, file_size
 
 
 def read_exact(f: BinaryIO, size: int, what: str) -> bytes:

@@ -55,6 +55,14 @@ def check_rigid(value: Matrix4) -> Matrix4:
 RigidMatrix4 = Annotated[Matrix4, AfterValidator(check_rigid)]
 """A :data:`Matrix4` that pydantic checks with :func:`check_rigid` (mounts, run headers)."""
 
+Vector3 = tuple[float, float, float]
+"""A point or extent (x, y, z), metres, as results and JSON hold it."""
+
+
+def as_vector3(v: NDArray[np.floating]) -> Vector3:
+    """The (3,) array ``v`` as a :data:`Vector3` of Python floats."""
+    return (float(v[0]), float(v[1]), float(v[2]))
+
 
 @dataclass(frozen=True, eq=False)
 class PointCloud:
@@ -71,7 +79,7 @@ class PointCloud:
     """
 
     points: NDArray[np.float32]
-    fields: Mapping[str, NDArray] = field(default_factory=dict)
+    fields: Mapping[str, NDArray[np.generic]] = field(default_factory=dict)
     origin: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
     width: int = 0
     height: int = 1
@@ -104,7 +112,7 @@ class PointCloud:
         """(N,) True where all three coordinates are finite."""
         return np.asarray(np.isfinite(self.points).all(axis=1))
 
-    def select(self, mask_or_index: NDArray) -> PointCloud:
+    def select(self, mask_or_index: NDArray[np.bool_] | NDArray[np.integer]) -> PointCloud:
         """A new unorganised cloud of the selected points, fields carried along."""
         pts = self.points[mask_or_index]
         fields = {k: v[mask_or_index] for k, v in self.fields.items()}
