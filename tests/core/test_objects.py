@@ -50,6 +50,24 @@ def test_an_object_on_two_sparse_lines_is_one_group_whatever_the_lines_phase() -
     assert group_points(far, np.ones(len(far), bool), PARAMS, 4, line_spacing_m=0.15).n_groups == 2
 
 
+def test_more_faces_of_a_displaced_object_join_it_rather_than_a_second_mark() -> None:
+    # A pillar moved across the tube: its old face missing, its new face appeared, and a side
+    # face newly seen a few cm off, not touching the new face's cells.
+    old, new = blob((2.0, -0.6, 0.5), 200, 0.08), blob((2.0, -0.5, 0.5), 200, 0.08)
+    side = blob((2.12, -0.5, 0.5), 60, 0.02)
+    cmp = np.vstack([new, side])
+    dev_c, dev_r = np.full(len(cmp), 0.05, np.float32), np.full(len(old), 0.05, np.float32)
+    cc, rc = np.ones(len(cmp), bool), np.ones(len(old), bool)
+    cg, rg = group_points(cmp, cc, PARAMS, 4), group_points(old, rc, PARAMS, 4)
+    assert cg.n_groups == 2 and rg.n_groups == 1
+    objs = build_anomalies(cmp, dev_c, cg, old, dev_r, rg, PARAMS)
+    assert [a.kind for a in objs.anomalies] == ["displaced"]
+    (a,) = objs.anomalies
+    assert a.n_points_comparison == len(cmp) and a.n_points_reference == len(old)
+    assert (objs.comparison_labels == 0).all() and (objs.reference_labels == 0).all()
+    assert a.displacement_m is not None and abs(a.displacement_m[1] - 0.1) < 0.02
+
+
 def _anomalies(cmp_changed: np.ndarray | None, ref_changed: np.ndarray | None):  # noqa: ANN202
     cmp = np.vstack([blob((2.0, 0.5, 0.3)), blob((6.0, -0.5, 0.3))])
     ref = np.vstack([blob((2.05, 0.5, 0.3)), blob((9.0, 0.0, 1.0))])

@@ -247,14 +247,35 @@ def build_anomalies(
     env_cmp = in_envelope if in_envelope is not None else np.zeros(len(cmp), bool)
     anomalies: list[Anomaly] = []
 
-    def add(
-        kind: AnomalyKind,
-        a: _Group | None,
-        m: _Group | None,
-        a_id: int | None,
-        m_id: int | None,
-    ) -> None:
-        parts = [g for g in (a, m) if g is not None]
+    # Further groups of either kind within reach of a displaced pair are more of the same
+    # object (another face of it, the sliver at its other end): one object, one red mark.
+    joined_a: dict[int, list[int]] = {mi: [] for mi in pairs}
+    joined_m: dict[int, list[int]] = {mi: [] for mi in pairs}
+    gone_with: set[int] = set()
+
+    def reach(g: _Group, mi: int) -> float:
+        return min(_box_gap(g, missing[mi]), _box_gap(g, appeared[pairs[mi]]))
+
+    if pairs:
+        for ai, a in enumerate(appeared):
+            if ai not in taken:
+                mi = min(pairs, key=lambda k: reach(a, k))
+                if reach(a, mi) <= params.pair_distance_m:
+                    joined_a[mi].append(ai)
+                    taken.add(ai)
+        for mj, m in enumerate(missing):
+            if mj not in pairs:
+                mi = min(pairs, key=lambda k: reach(m, k))
+                if reach(m, mi) <= params.pair_distance_m:
+                    joined_m[mi].append(mj)
+                    gone_with.add(mj)
+
+    def add(kind: AnomalyKind, a_ids: list[int], m_ids: list[int]) -> None:
+        """One anomaly of these appeared and missing groups; the first of each is the
+        object's main part (its place, and with both, its displacement)."""
+        a = appeared[a_ids[0]] if a_ids else None
+        m = missing[m_ids[0]] if m_ids else None
+        parts = [appeared[i] for i in a_ids] + [missing[i] for i in m_ids]
         pts = np.vstack([g.points for g in parts])
         dev = np.concatenate([g.deviation for g in parts])
         lo, hi = pts.min(axis=0), pts.max(axis=0)
@@ -262,17 +283,16 @@ def build_anomalies(
         here = a if a is not None else m
         assert here is not None
         centre = here.points.mean(axis=0)
-        env = bool(a_id is not None and env_cmp[comparison_groups.labels == a_id].any())
+        in_a = np.isin(comparison_groups.labels, a_ids)
+        env = bool(a_ids and env_cmp[in_a].any())
         max_dev = float(dev.max()) if len(dev) else 0.0
         disp = None
         if a is not None and m is not None:
             disp = as_vector3(a.points.mean(axis=0) - m.points.mean(axis=0))
             max_dev = max(max_dev, float(np.linalg.norm(disp)))
         aid = len(anomalies)
-        if a_id is not None:
-            cmp_labels[comparison_groups.labels == a_id] = aid
-        if m_id is not None:
-            ref_labels[reference_groups.labels == m_id] = aid
+        cmp_labels[in_a] = aid
+        ref_labels[np.isin(reference_groups.labels, m_ids)] = aid
         anomalies.append(
             Anomaly(
                 id=aid,
@@ -287,21 +307,21 @@ def build_anomalies(
                 severity=_severity(max_dev, hi - lo, env, params),
                 in_envelope=env,
                 displacement_m=disp,
-                n_points_comparison=int(len(a.points)) if a is not None else 0,
-                n_points_reference=int(len(m.points)) if m is not None else 0,
+                n_points_comparison=sum(len(appeared[i].points) for i in a_ids),
+                n_points_reference=sum(len(missing[i].points) for i in m_ids),
             )
         )
 
     for mi, ai in pairs.items():
-        add("displaced", appeared[ai], missing[mi], ai, mi)
+        add("displaced", [ai, *joined_a[mi]], [mi, *joined_m[mi]])
     for ai, a in enumerate(appeared):
         if ai not in taken and big_a[ai]:
             new: AnomalyKind = "displaced" if _present_nearby(a, ref, params) else "appeared"
-            add(new, a, None, ai, None)
+            add(new, [ai], [])
     for mi, m in enumerate(missing):
-        if mi not in pairs and big_m[mi]:
+        if mi not in pairs and mi not in gone_with and big_m[mi]:
             gone: AnomalyKind = "displaced" if _present_nearby(m, cmp, params) else "missing"
-            add(gone, None, m, None, mi)
+            add(gone, [], [mi])
     return Objects(anomalies, cmp_labels, ref_labels, len(unconfirmed))
 
 
