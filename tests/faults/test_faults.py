@@ -150,7 +150,15 @@ def test_a_worker_killed_mid_comparison_finishes_the_job_once(tmp_path: Path) ->
                 indices = _anomaly_indices(stack, cid)
                 assert len(indices) == len(set(indices)) == done["anomaly_count"]
                 assert stack.count(Comparison, Comparison.scan_id == r.json()["id"]) == 1
-                assert stack.count(Artefact, Artefact.comparison_id == cid) == 2
+                engine = stack.engine()
+                with engine.connect() as conn:
+                    names = sorted(
+                        conn.execute(
+                            sa.select(Artefact.name).where(Artefact.comparison_id == cid)
+                        ).scalars()
+                    )
+                engine.dispose()
+                assert names == ["decision", "tube", "viewer"]  # each once
         finally:
             worker.stop()
 
