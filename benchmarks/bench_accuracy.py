@@ -461,10 +461,17 @@ def markdown(records: list[dict[str, Any]], summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def run(quick: bool = False) -> dict[str, Any]:
-    """Every cell of the matrix and the tube scenario; returns records, summary and markdown."""
+def run(quick: bool = False, paper_only: bool = False) -> dict[str, Any]:
+    """Every cell of the matrix and the tube scenario (``paper_only``: the cells of the paper's
+    own result, 40 Hz up to 0.5 m/s); returns records, summary and markdown."""
     fingerprint = core_fingerprint()
     cells = corridor_cells(quick) + tube_cells(quick)
+    if paper_only:
+        cells = [
+            c
+            for c in cells
+            if c.scene == "corridor" and c.rotation_hz == 40.0 and c.speed_mps <= 0.5
+        ]
     records = []
     t0 = time.perf_counter()
     for i, cell in enumerate(cells):
@@ -486,9 +493,12 @@ def run(quick: bool = False) -> dict[str, Any]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a few cells only")
+    parser.add_argument(
+        "--paper", action="store_true", help="only the paper's cells: 40 Hz, up to 0.5 m/s"
+    )
     parser.add_argument("--out", type=Path, help="write the JSON results here")
     args = parser.parse_args()
-    emit(run(quick=args.quick), args.out)
+    emit(run(quick=args.quick, paper_only=args.paper), args.out)
 
 
 if __name__ == "__main__":
