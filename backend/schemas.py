@@ -617,3 +617,16 @@ class HealthPublic(BaseModel):
     broker: str
     workers: int = Field(description="Worker processes seen within the staleness window.")
     version: str
+
+
+class LivePublic(BaseModel):
+    status: Literal["alive"] = "alive"
+
+
+class ReadinessPublic(BaseModel):
+    status: Literal["ready", "not ready"]
+    details: HealthPublic | None = Field(
+        default=None,
+        description="The checks behind the answer (mode, database, migrations, broker, workers, "
+        "version): for an admin token only.",
+    )

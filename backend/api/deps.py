@@ -9,6 +9,7 @@ from typing import Annotated
 
 from fastapi import Depends, Header, Path, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from backend.core.context import ServiceContext
@@ -102,6 +103,27 @@ def get_current_token(
 
 
 CurrentUser = Annotated[ApiToken, Depends(get_current_token)]
+
+
+def caller_is_admin(
+    request: Request,
+    ctx: ContextDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+) -> bool:
+    """For public routes that say more to an admin: True for a live admin token; any other
+    caller (none, a bad token, another role, a throttled address) is anonymous, never 401."""
+    if credentials is None or credentials.scheme.lower() != "bearer":
+        return False
+    client = request.client.host if request.client else "unknown"
+    try:
+        with ctx.sessions() as session:
+            token = authenticate_client(ctx, session, credentials.credentials, client)
+            return token.role == "admin"
+    except (ServiceError, SQLAlchemyError):
+        return False
+
+
+IsAdminDep = Annotated[bool, Depends(caller_is_admin)]
 
 
 def require(*roles: str) -> Callable[[ApiToken], ApiToken]:

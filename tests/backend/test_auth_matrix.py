@@ -22,6 +22,8 @@ PUBLIC, TICKET = "public", "ticket"
 
 ROLES: dict[str, str] = {
     "GET /api/v1/health": PUBLIC,
+    "GET /api/v1/health/live": PUBLIC,
+    "GET /api/v1/health/ready": PUBLIC,
     "GET /metrics": PUBLIC,
     "GET /api/v1/auth/me": ANY,
     "POST /api/v1/tokens": ADMIN,
