@@ -19,6 +19,7 @@ import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
+from backend.core.logs import configure_logging
 from backend.core.settings import Settings
 
 log = logging.getLogger("tubewatch.serve")
@@ -165,6 +166,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         # Links point at the viewer this command starts (unless TUBEWATCH_VIEWER_URL says).
         os.environ["TUBEWATCH_VIEWER_PORT"] = str(args.viewer_port)
         settings = settings.model_copy(update={"viewer_port": args.viewer_port})
+    configure_logging(settings.log_format, settings.log_level)
     code = _check_or_migrate(settings, args.migrate)
     if code:
         return code
@@ -184,7 +186,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
     # that was there before it: make that one end this function cleanly, worker included.
     previous = {sig: signal.signal(sig, _stop_serving) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
+        # Our handler and format for uvicorn's own lines; our access line replaces its.
+        uvicorn.run(
+            create_app(settings),
+            host=args.host,
+            port=args.port,
+            log_config=None,
+            access_log=False,
+        )
     except _StopServingError:
         pass
     finally:

@@ -26,6 +26,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import tubewatch
+from backend.api.access import RequestLog
 from backend.api.edge import SecurityHeaders
 from backend.api.problems import install_problem_handlers
 from backend.api.routes import api_router
@@ -78,6 +79,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_problem_handlers(app)
     app.add_middleware(SecurityHeaders)
     app.add_middleware(RequestMetrics, metrics=metrics)
+    app.add_middleware(RequestLog)  # outermost: the request id is there for all the others
     app.include_router(api_router)
     static = StaticFiles(directory=STATIC_DIR, html=True, check_dir=False)
     app.mount("/dashboard", _WithHeaders(static, PAGE_HEADERS), name="dashboard")

@@ -105,6 +105,11 @@ class Settings(BaseSettings):
     webhook_dispatch_lease_s: float = 60.0
     """A message sent to the queue but not attempted within this is sent again."""
 
+    log_format: Literal["json", "text"] = "text"
+    """``json``: one JSON object per log line (for a log collector); ``text``: for people.
+    Either way every line names its request id and comparison job (backend.core.logs)."""
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+
     viewer_port: int = Field(default=8080, ge=1, le=65535)
     """The port ``tubewatch serve`` starts the viewer on, and viewer links' port when
     ``viewer_url`` is unset."""

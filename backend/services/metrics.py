@@ -108,13 +108,13 @@ class RequestMetrics:
         try:
             await self.app(scope, receive, send_status)
         finally:
-            template = _template(scope)
+            template = route_template(scope)
             method = str(scope["method"])
             self.metrics.requests.labels(method, template, str(status)).inc()
             self.metrics.latency.labels(method, template).observe(time.perf_counter() - started)
 
 
-def _template(scope: Scope) -> str:
+def route_template(scope: Scope) -> str:
     """The matched route's template with the prefix of the router it is included by
     (``/api/v1`` + ``/tubes/{tube_id}``); a mount's path; else ``unmatched``."""
     path = getattr(scope.get("route"), "path", None)
