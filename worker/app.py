@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 from celery import signals
 
 from backend.core.broker import make_celery, send_comparison
+from backend.core.logs import configure_logging
 from backend.core.settings import get_settings
 from worker.context import current_context
 
@@ -25,6 +26,13 @@ app.conf.include = ["worker.tasks"]
 
 _supervisor: dict[str, Supervisor] = {}
 """The recovery supervisor this worker process runs, under "current" while it is ready."""
+
+
+@signals.setup_logging.connect
+def _setup_logging(**_: Any) -> None:
+    """Our handler and format in the main process and every pool process, instead of Celery's
+    (connecting this signal is how Celery is told to leave logging alone)."""
+    configure_logging(settings.log_format, settings.log_level)
 
 
 @signals.worker_ready.connect

@@ -9,6 +9,7 @@ task runs, a comparison has one set of anomalies.
 
 from __future__ import annotations
 
+import contextvars
 import errno
 import logging
 import os
@@ -111,7 +112,11 @@ class _Heartbeat:
     def __init__(self, ctx: ServiceContext, comparison_id: int, owner: str) -> None:
         self.ctx, self.comparison_id, self.owner = ctx, comparison_id, owner
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="job-heartbeat", daemon=True)
+        # The thread's log lines carry the job's ids too (a thread does not inherit them).
+        context = contextvars.copy_context()
+        self._thread = threading.Thread(
+            target=context.run, args=(self._run,), name="job-heartbeat", daemon=True
+        )
 
     def __enter__(self) -> _Heartbeat:
         self._thread.start()

@@ -6,7 +6,8 @@ import random
 
 from celery import Task
 
-from backend.core.broker import COMPARE_TASK
+from backend.core.broker import COMPARE_TASK, REQUEST_ID_TASK_HEADER
+from backend.core.logs import log_context
 from worker.app import app, settings
 from worker.comparison import TransientError, mark_failed, run_comparison
 from worker.context import current_context
@@ -24,12 +25,21 @@ def retry_delay_s(retries: int) -> float:
 @app.task(name=COMPARE_TASK, bind=True, acks_late=True, max_retries=settings.task_max_retries)
 def compare_scans(self: Task, comparison_id: int) -> str:
     """Compare a scan with its segment's reference and store the result (job row by id)."""
-    try:
-        outcome = run_comparison(current_context(), comparison_id)
-    except TransientError as exc:
-        if self.request.retries >= self.max_retries:
-            mark_failed(current_context(), comparison_id, f"gave up after retries: {exc}")
-            raise
-        raise self.retry(exc=exc, countdown=retry_delay_s(self.request.retries)) from exc
-    dispatch(outcome.messages)  # webhooks of the alarm raised or cleared, or of the failure
-    return f"{outcome.status}: {outcome.detail}"
+    with log_context(request=queued_by(self), job=comparison_id):
+        try:
+            outcome = run_comparison(current_context(), comparison_id)
+        except TransientError as exc:
+            if self.request.retries >= self.max_retries:
+                mark_failed(current_context(), comparison_id, f"gave up after retries: {exc}")
+                raise
+            raise self.retry(exc=exc, countdown=retry_delay_s(self.request.retries)) from exc
+        dispatch(outcome.messages)  # webhooks of the alarm raised or cleared, or of the failure
+        return f"{outcome.status}: {outcome.detail}"
+
+
+def queued_by(task: Task) -> str | None:
+    """The id of the API request that queued this message (none for a recovery's re-queue)."""
+    value = getattr(task.request, REQUEST_ID_TASK_HEADER, None)
+    if value is None:
+        value = (getattr(task.request, "headers", None) or {}).get(REQUEST_ID_TASK_HEADER)
+    return str(value) if value else None

@@ -10,9 +10,12 @@ from __future__ import annotations
 
 from celery import Celery
 
+from backend.core.logs import request_id
 from backend.core.settings import Settings
 
 COMPARE_TASK = "tubewatch.compare_scans"
+REQUEST_ID_TASK_HEADER = "tubewatch_request_id"
+"""The message header with the id of the API request that queued a job (for the job's logs)."""
 
 
 def make_celery(settings: Settings, main: str = "tubewatch") -> Celery:
@@ -54,5 +57,7 @@ def make_celery(settings: Settings, main: str = "tubewatch") -> Celery:
 
 
 def send_comparison(app: Celery, settings: Settings, comparison_id: int) -> None:
-    """Enqueue the comparison job (payload: its id only)."""
-    app.send_task(COMPARE_TASK, args=[comparison_id], queue=settings.queue_name)
+    """Enqueue the comparison job (payload: its id only; the current request id as a header)."""
+    rid = request_id.get()
+    headers = {REQUEST_ID_TASK_HEADER: rid} if rid else None
+    app.send_task(COMPARE_TASK, args=[comparison_id], queue=settings.queue_name, headers=headers)
