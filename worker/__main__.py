@@ -9,8 +9,10 @@ from worker.app import app, settings
 
 def main(argv: list[str]) -> None:
     args = ["worker", "--loglevel", "INFO", "--queues", settings.queue_name]
-    # Broadcast (mingle, gossip, remote control) needs fanout, which the SQLite broker lacks.
-    args += ["--without-mingle", "--without-gossip", "--without-heartbeat"]
+    if not settings.uses_redis:
+        # Broadcast (mingle, gossip, heartbeat events) needs fanout, which the SQLite broker
+        # lacks; on Redis they stay on, so Flower and Celery exporters see the workers.
+        args += ["--without-mingle", "--without-gossip", "--without-heartbeat"]
     app.worker_main(args + argv)
 
 

@@ -47,8 +47,12 @@ def make_celery(settings: Settings, main: str = "tubewatch") -> Celery:
         worker_prefetch_multiplier=1,
         worker_max_tasks_per_child=50,
         worker_hijack_root_logger=False,
-        # Remote control needs fanout, which the SQLite broker lacks.
+        # Remote control, events (Flower, Celery exporters) and the workers' heartbeat, gossip
+        # and mingle need fanout, which the SQLite broker lacks (python -m worker turns the
+        # last three off there).
         worker_enable_remote_control=settings.uses_redis,
+        worker_send_task_events=settings.uses_redis,
+        task_send_sent_event=settings.uses_redis,
         task_serializer="json",
         accept_content=["json"],
         enable_utc=True,

@@ -1,15 +1,26 @@
 """The worker's side of observability, through real worker processes: its log lines name the
-comparison job and the request that queued it."""
+comparison job and the request that queued it; on Redis it sends Celery events and heartbeats
+(Flower and Celery exporters see it), on the local SQLite broker it runs as before."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import threading
 import time
 import uuid
+from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
-from tests.backend.stack import WorkerProcess, auth, make_segment, upload
+from backend.core.broker import make_celery, send_comparison
+from backend.core.logs import log_context
+from tests.backend.stack import Stack, WorkerProcess, auth, make_segment, start_worker, upload
 from tests.worker.test_comparisons import CHANGED, REFERENCE
+
+NO_SUCH_JOB = 987_654_321
+"""A comparison id no row has: the task claims nothing and logs that it skipped it (fast)."""
 
 
 def _wait_for_line(worker: WorkerProcess, needle: str, timeout_s: float = 60.0) -> str:
@@ -40,3 +51,54 @@ def test_a_jobs_lines_name_it_and_the_request_that_queued_it(
     # The worker of these tests writes text lines: "... [req=<id> job=<id>] message".
     line = _wait_for_line(worker, f"comparison {job} done", timeout_s=120)
     assert f"[req={rid} job={job}]" in line, line
+
+
+def test_on_redis_the_worker_sends_events_and_json_lines(stack: Stack) -> None:
+    if stack.mode != "postgres":
+        pytest.skip("Celery events and heartbeats need Redis (the SQLite broker has no fanout)")
+    # A queue of its own, so the session's worker does not take the message.
+    settings = stack.settings.model_copy(update={"queue_name": f"{stack.settings.queue_name}-ev"})
+    env = {"TUBEWATCH_LOG_FORMAT": "json", "TUBEWATCH_QUEUE_NAME": settings.queue_name}
+    json_stack = dataclasses.replace(stack, env={**stack.env, **env})
+    app = make_celery(settings)
+    seen: list[dict[str, Any]] = []
+    with app.connection() as conn:
+        receiver = app.events.Receiver(conn, handlers={"*": seen.append})
+        listening = threading.Thread(
+            target=lambda: receiver.capture(limit=None, timeout=None, wakeup=False), daemon=True
+        )
+        listening.start()
+        time.sleep(0.5)  # the receiver's queue is bound before anything is sent
+        worker = start_worker(json_stack)
+        try:
+            with log_context(request="evt-req-1"):
+                send_comparison(app, settings, NO_SUCH_JOB)
+            line = json.loads(_wait_for_line(worker, f"comparison {NO_SUCH_JOB} skipped", 20))
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and not _has_all(seen, worker.hostname):
+                time.sleep(0.2)
+        finally:
+            receiver.should_stop = True
+            worker.stop()
+    assert line["job_id"] == NO_SUCH_JOB and line["request_id"] == "evt-req-1", line
+    assert line["level"] == "INFO" and line["logger"] == "worker.comparison"
+    kinds = {(e["type"], e.get("hostname")) for e in seen}
+    assert ("worker-online", worker.hostname) in kinds
+    assert ("worker-heartbeat", worker.hostname) in kinds  # not run --without-heartbeat
+    sent = [e for e in seen if e["type"] == "task-sent"]  # task_send_sent_event, producer side
+    started = [e for e in seen if e["type"] == "task-started"]  # worker_send_task_events
+    assert sent and sent[0]["name"] == "tubewatch.compare_scans", seen
+    assert started and started[0]["uuid"] == sent[0]["uuid"]
+
+
+def _has_all(seen: list[dict[str, Any]], hostname: str) -> bool:
+    kinds = {e["type"] for e in seen if e.get("hostname") == hostname} | {
+        e["type"] for e in seen if e["type"] == "task-sent"
+    }
+    return {"worker-online", "worker-heartbeat", "task-sent", "task-started"} <= kinds
+
+
+def test_on_the_sqlite_broker_events_stay_off(stack: Stack) -> None:
+    conf = make_celery(stack.settings).conf
+    on_redis = stack.mode == "postgres"
+    assert conf.worker_send_task_events is on_redis and conf.task_send_sent_event is on_redis
