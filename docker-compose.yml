@@ -1,9 +1,10 @@
-# TubeWatch, distributed: PostgreSQL, Redis, a prestart migration, the API, the workers and the
-# 3D viewer, the API and workers sharing one data volume for scans and artefacts.
+# TubeWatch, distributed: PostgreSQL, Redis, a prestart migration, the API, the workers, the
+# 3D viewer and Prometheus, the API and workers sharing one data volume for scans and artefacts.
 #
 #   POSTGRES_PASSWORD=... docker compose up --build --scale worker=2
 #   dashboard http://localhost:8000/ (TUBEWATCH_PUBLIC_URL), viewer http://localhost:8080
-#   (TUBEWATCH_VIEWER_URL: where the viewer links handed to browsers point)
+#   (TUBEWATCH_VIEWER_URL: where the viewer links handed to browsers point), Prometheus
+#   http://localhost:9090 (scraping the API's /metrics, deploy/prometheus.yml)
 #   docker compose exec api python -m backend.cli token create --role admin
 #
 # There is no default password: compose refuses to start without POSTGRES_PASSWORD, and the
@@ -19,6 +20,7 @@ x-service-env: &service-env
   TUBEWATCH_MAX_UPLOAD_BYTES: ${TUBEWATCH_MAX_UPLOAD_BYTES:-536870912}
   TUBEWATCH_PUBLIC_URL: ${TUBEWATCH_PUBLIC_URL:-http://localhost:8000}
   TUBEWATCH_VIEWER_URL: ${TUBEWATCH_VIEWER_URL:-http://localhost:8080}
+  TUBEWATCH_LOG_FORMAT: ${TUBEWATCH_LOG_FORMAT:-json}
 
 x-app: &app
   build:
@@ -79,7 +81,7 @@ services:
         condition: service_healthy
     healthcheck:
       test: ["CMD", "python", "-c",
-             "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/api/v1/health', timeout=4).status != 200)"]
+             "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/api/v1/health/ready', timeout=4).status != 200)"]
       interval: 10s
       timeout: 5s
       retries: 6
@@ -122,7 +124,27 @@ services:
       retries: 3
       start_period: 30s
 
+  prometheus:
+    image: prom/prometheus:v2.53.2
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus",
+              "--storage.tsdb.retention.time=30d"]
+    volumes:
+      - ./deploy/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus-data:/prometheus
+    ports:
+      - "${TUBEWATCH_PROMETHEUS_PORT:-9090}:9090"
+    depends_on:
+      api:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9090/-/ready"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+    restart: unless-stopped
+
 volumes:
   tubewatch-data:
   postgres-data:
   redis-data:
+  prometheus-data:

@@ -98,3 +98,47 @@ def test_compose_structure_health_checks_prestart_and_volumes() -> None:
     for var in re.findall(r"\$\{([^}]*)\}", text):
         assert re.fullmatch(r"[A-Z_]+(:?[-?][^}]*)?", var), var
     assert "${POSTGRES_PASSWORD:?" in text and "POSTGRES_PASSWORD:-" not in text
+
+
+def test_compose_prometheus_scrapes_the_api_and_the_api_checks_readiness() -> None:
+    yaml = pytest.importorskip("yaml")
+    from backend.api.app import create_app
+    from backend.core.settings import Settings
+
+    services = yaml.safe_load(COMPOSE.read_text())["services"]
+    served = set(create_app(Settings()).openapi()["paths"])  # the operations the API serves
+    # The API's health check is its readiness, a route the app serves.
+    check = " ".join(services["api"]["healthcheck"]["test"])
+    ready = re.search(r"http://127\.0\.0\.1:8000(/[^'\" ]+)", check)
+    assert ready and ready.group(1) == "/api/v1/health/ready" and ready.group(1) in served
+    # Prometheus reads the file mounted where its --config.file says, and that file scrapes the
+    # API's /metrics at the compose service's name and port.
+    prom = services["prometheus"]
+    config_path = next(a.split("=", 1)[1] for a in prom["command"] if a.startswith("--config."))
+    (mount,) = [v for v in prom["volumes"] if v.split(":")[1] == config_path]
+    source = ROOT / mount.split(":")[0]
+    assert source.is_file() and mount.endswith(":ro")
+    config = yaml.safe_load(source.read_text())
+    (job,) = config["scrape_configs"]
+    assert job.get("metrics_path", "/metrics") == "/metrics" and "/metrics" in served
+    api_port = services["api"]["command"][services["api"]["command"].index("--port") + 1]
+    assert job["static_configs"][0]["targets"] == [f"api:{api_port}"]
+    assert prom["depends_on"]["api"]["condition"] == "service_healthy"
+    assert prom["healthcheck"]["test"][0] == "CMD" and any(
+        p.endswith(":9090") for p in prom["ports"]
+    )
+    assert "prometheus-data" in yaml.safe_load(COMPOSE.read_text())["volumes"]
+    # The service logs one JSON object per line for a log collector.
+    assert services["api"]["environment"]["TUBEWATCH_LOG_FORMAT"] == "${TUBEWATCH_LOG_FORMAT:-json}"
+
+
+def test_promtool_accepts_the_scrape_config() -> None:
+    promtool = shutil.which("promtool")
+    if promtool is None:
+        pytest.skip("no promtool here; the structure test above checks the scrape config")
+    out = subprocess.run(
+        [promtool, "check", "config", str(ROOT / "deploy" / "prometheus.yml")],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
