@@ -1,6 +1,7 @@
 """Prometheus metrics of the API: requests and their latencies per route (counted in this
-process), and the comparisons in the database with their durations by stage (read at scrape,
-so every API process reports what all the workers did)."""
+process), and the comparisons in the database: by status (the queue), the oldest one's wait,
+their durations and their stages' (read at scrape, so every API process reports what all the
+workers did)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from prometheus_client.registry import Collector
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.core.context import ServiceContext
-from backend.models import Comparison
+from backend.models import Comparison, utcnow
 
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
 
@@ -45,7 +46,9 @@ class ApiMetrics:
 
 
 class ComparisonCollector(Collector):
-    """Comparisons by status, and the stage durations (``timings_s``) of the finished ones."""
+    """Comparisons by status, how long the oldest queued one has waited (the queue's depth is
+    ``tubewatch_comparisons{status="queued"}``), the finished ones' durations, start to end,
+    by outcome, and the stage durations (``timings_s``) of the done ones."""
 
     def __init__(self, ctx: ServiceContext) -> None:
         self.ctx = ctx
@@ -59,6 +62,15 @@ class ComparisonCollector(Collector):
             "Durations of the finished comparisons' stages (the core's timings), by stage",
             labels=["stage"],
         )
+        waiting = GaugeMetricFamily(
+            "tubewatch_comparison_oldest_queued_seconds",
+            "How long the oldest queued comparison has waited for a worker (0: none waits)",
+        )
+        durations = SummaryMetricFamily(
+            "tubewatch_comparison_duration_seconds",
+            "Finished comparisons from a worker's start to their end, by outcome",
+            labels=["status"],
+        )
         counts: dict[str, int] = defaultdict(int)
         sums: dict[str, float] = defaultdict(float)
         with self.ctx.sessions() as session:
@@ -66,6 +78,23 @@ class ComparisonCollector(Collector):
                 sa.select(Comparison.status, sa.func.count()).group_by(Comparison.status)
             ):
                 by_status.add_metric([str(status)], float(n))
+            oldest = session.scalar(
+                sa.select(sa.func.min(Comparison.created_at)).where(Comparison.status == "queued")
+            )
+            waiting.add_metric([], max(0.0, (utcnow() - oldest).total_seconds()) if oldest else 0)
+            for status in ("done", "failed"):
+                n_done, total_s = 0, 0.0
+                for started, finished in session.execute(
+                    sa.select(Comparison.started_at, Comparison.finished_at).where(
+                        Comparison.status == status,
+                        Comparison.started_at.is_not(None),
+                        Comparison.finished_at.is_not(None),
+                    )
+                ):
+                    if started is not None and finished is not None:  # so the query says
+                        n_done += 1
+                        total_s += max(0.0, (finished - started).total_seconds())
+                durations.add_metric([status], count_value=n_done, sum_value=total_s)
             for (timings,) in session.execute(
                 sa.select(Comparison.timings_s).where(Comparison.status == "done")
             ):
@@ -75,6 +104,8 @@ class ComparisonCollector(Collector):
         for stage in sorted(counts):
             stages.add_metric([stage], count_value=counts[stage], sum_value=sums[stage])
         yield by_status
+        yield waiting
+        yield durations
         yield stages
 
 

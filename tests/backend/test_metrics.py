@@ -1,17 +1,26 @@
-"""GET /metrics: requests counted and timed under their route template, never the raw path."""
+"""GET /metrics: requests counted and timed under their route template, never the raw path;
+the comparisons' queue and durations as the database holds them."""
 
 from __future__ import annotations
 
 import re
+from datetime import timedelta
 
+import pytest
+import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
-from tests.backend.stack import auth
+from backend.models import Comparison, utcnow
+from tests.backend.scenes import tube_scan
+from tests.backend.stack import Stack, auth, cloud_bytes, make_segment, upload
+
+REFERENCE, LATER = (cloud_bytes(tube_scan(seed=seed)) for seed in (1, 2))
 
 
 def _value(text: str, name: str, **labels: str) -> float:
     want = ",".join(f'{k}="{v}"' for k, v in labels.items())
-    found = re.search(rf"^{re.escape(name)}\{{{re.escape(want)}\}} (\S+)$", text, re.M)
+    braces = re.escape(f"{{{want}}}") if labels else ""
+    found = re.search(rf"^{re.escape(name)}{braces} (\S+)$", text, re.M)
     return float(found.group(1)) if found else 0.0
 
 
@@ -38,3 +47,40 @@ def test_requests_are_counted_by_route_template(client: TestClient, tokens: dict
     assert re.search(r'^tubewatch_comparisons\{status="\w+"\} \d', text, re.M) or (
         "# TYPE tubewatch_comparisons gauge" in text
     )
+
+
+def test_the_queue_and_comparison_durations_are_read_from_the_database(
+    client: TestClient, tokens: dict[str, str], stack: Stack
+) -> None:
+    # No worker runs in tests/backend: an uploaded comparison stays queued.
+    seg = make_segment(client, tokens["admin"], start=700.0, end=750.0)
+    assert upload(client, tokens["mover"], seg["id"], REFERENCE).status_code == 201
+    r = upload(client, tokens["mover"], seg["id"], LATER, kind="comparison")
+    assert r.status_code == 201 and r.json()["comparison"], r.text
+    job = r.json()["comparison"]["id"]
+    hour_ago = utcnow() - timedelta(hours=1)
+    _update(stack, job, created_at=hour_ago)
+    before = client.get("/metrics").text
+    assert _value(before, "tubewatch_comparisons", status="queued") >= 1
+    assert _value(before, "tubewatch_comparison_oldest_queued_seconds") >= 3600
+    # The job as a worker leaves it when it fails after 42 s.
+    _update(
+        stack,
+        job,
+        status="failed",
+        started_at=hour_ago,
+        finished_at=hour_ago + timedelta(seconds=42),
+    )
+    after = client.get("/metrics").text
+    assert _value(after, "tubewatch_comparison_oldest_queued_seconds") < 3600
+    name = "tubewatch_comparison_duration_seconds"
+    for suffix, grown in (("_count", 1.0), ("_sum", 42.0)):
+        was = _value(before, name + suffix, status="failed")
+        assert _value(after, name + suffix, status="failed") == pytest.approx(was + grown)
+
+
+def _update(stack: Stack, comparison_id: int, **values: object) -> None:
+    engine = stack.engine()
+    with engine.begin() as conn:
+        conn.execute(sa.update(Comparison).where(Comparison.id == comparison_id).values(**values))
+    engine.dispose()
