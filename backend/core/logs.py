@@ -32,6 +32,8 @@ job_id: ContextVar[int | None] = ContextVar("tubewatch_job_id", default=None)
 LogFormat = Literal["json", "text"]
 TEXT_FORMAT = "%(asctime)s %(levelname)s %(name)s [req=%(request_id)s job=%(job_id)s] %(message)s"
 _STANDARD = frozenset(logging.makeLogRecord({}).__dict__) | {"message", "asctime", "taskName"}
+_DROPPED = frozenset({"color_message"})
+"""uvicorn's copy of its message with terminal colour codes."""
 _HANDLER_MARK = "_tubewatch_handler"
 
 
@@ -79,7 +81,7 @@ class JsonFormatter(logging.Formatter):
             "message": record.getMessage(),
         }
         for key, value in record.__dict__.items():
-            if key not in _STANDARD and not key.startswith("_"):
+            if key not in _STANDARD and key not in _DROPPED and not key.startswith("_"):
                 line[key] = value
         if record.exc_info:
             line["exc"] = self.formatException(record.exc_info)

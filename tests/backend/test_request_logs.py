@@ -13,7 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from backend.api.app import create_app
-from backend.core.logs import make_handler
+from backend.core.logs import log_context, make_handler
 from backend.core.settings import Settings
 from tests.backend.stack import Stack, auth
 
@@ -85,3 +85,19 @@ def test_log_format_is_a_setting(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     monkeypatch.setenv("TUBEWATCH_LOG_FORMAT", "yaml")
     with pytest.raises(ValueError, match="log_format"):
         Settings(data_dir=tmp_path)
+
+
+def test_a_json_line_holds_the_extra_fields_but_not_uvicorns_coloured_copy() -> None:
+    stream = io.StringIO()
+    logger = logging.getLogger("tubewatch.test.fields")
+    handler = make_handler("json", stream)
+    logger.addHandler(handler)
+    try:
+        with log_context(request="r-1", job=7):
+            logger.warning("moved %d mm", 25, extra={"color_message": "\x1b[36mx", "n": 3})
+    finally:
+        logger.removeHandler(handler)
+    line = json.loads(stream.getvalue())
+    assert line["message"] == "moved 25 mm" and line["level"] == "WARNING"
+    assert line["request_id"] == "r-1" and line["job_id"] == 7 and line["n"] == 3
+    assert "color_message" not in line
