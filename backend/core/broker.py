@@ -10,9 +10,12 @@ from __future__ import annotations
 
 from celery import Celery
 
+from backend.core.logs import request_id
 from backend.core.settings import Settings
 
 COMPARE_TASK = "tubewatch.compare_scans"
+REQUEST_ID_TASK_HEADER = "tubewatch_request_id"
+"""The message header with the id of the API request that queued a job (for the job's logs)."""
 
 
 def make_celery(settings: Settings, main: str = "tubewatch") -> Celery:
@@ -44,8 +47,12 @@ def make_celery(settings: Settings, main: str = "tubewatch") -> Celery:
         worker_prefetch_multiplier=1,
         worker_max_tasks_per_child=50,
         worker_hijack_root_logger=False,
-        # Remote control needs fanout, which the SQLite broker lacks.
+        # Remote control, events (Flower, Celery exporters) and the workers' heartbeat, gossip
+        # and mingle need fanout, which the SQLite broker lacks (python -m worker turns the
+        # last three off there).
         worker_enable_remote_control=settings.uses_redis,
+        worker_send_task_events=settings.uses_redis,
+        task_send_sent_event=settings.uses_redis,
         task_serializer="json",
         accept_content=["json"],
         enable_utc=True,
@@ -54,5 +61,7 @@ def make_celery(settings: Settings, main: str = "tubewatch") -> Celery:
 
 
 def send_comparison(app: Celery, settings: Settings, comparison_id: int) -> None:
-    """Enqueue the comparison job (payload: its id only)."""
-    app.send_task(COMPARE_TASK, args=[comparison_id], queue=settings.queue_name)
+    """Enqueue the comparison job (payload: its id only; the current request id as a header)."""
+    rid = request_id.get()
+    headers = {REQUEST_ID_TASK_HEADER: rid} if rid else None
+    app.send_task(COMPARE_TASK, args=[comparison_id], queue=settings.queue_name, headers=headers)
