@@ -59,8 +59,11 @@ def _spread(
     """Relative MAD and median of |steps| along ``axis`` (steps of 0 are ignored)."""
     s = np.abs(steps)
     s = np.where(s > 1e-9, s, np.nan)
-    m = np.nanmedian(s, axis=axis, keepdims=True)
-    mad = np.nanmedian(np.abs(s - m), axis=axis, keepdims=True)
+    # Without NaNs nanmedian is median (the same partition and mean), minus its Python loop
+    # over rows.
+    median = np.median if not np.isnan(s).any() else np.nanmedian
+    m = median(s, axis=axis, keepdims=True)
+    mad = median(np.abs(s - m), axis=axis, keepdims=True)
     m, mad = np.squeeze(m, axis), np.squeeze(mad, axis)
     return mad / np.maximum(m, 1e-12), m
 
