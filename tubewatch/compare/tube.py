@@ -216,9 +216,9 @@ def analyse_tube(
         sel = order[bounds[s] : bounds[s + 1]]
         if len(sel) < params.min_points:
             continue
+        if len(sel) > 20000:
+            sel = sel[:: len(sel) // 20000]  # thin before gathering: the same points
         yz = pts[sel, 1:]
-        if len(yz) > 20000:
-            yz = yz[:: len(yz) // 20000]
         c, r, inl = fit_circle(yz)
         res = np.linalg.norm(yz[inl] - c, axis=1) - r
         centres[s], diam[s], rms[s] = c, 2 * r, float(np.sqrt(np.mean(res**2)))
