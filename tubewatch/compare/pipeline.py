@@ -193,6 +193,7 @@ def compare(
         reference_map=(
             ref_model.planes if params.registration.voxel_size_m == det.plane_voxel_m else None
         ),
+        reference_line_spacing_m=ref_model.line_spacing_m,
         on_progress=lambda f, s: on_progress(0.45 * f, s),
     )
     cmp_aligned = reg.apply(cmp_cloud.points)

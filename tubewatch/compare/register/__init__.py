@@ -15,6 +15,7 @@ FPFH + RANSAC (:mod:`.global_init`) remains the fallback when no prior exists.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TypedDict
 
 import numpy as np
@@ -24,9 +25,11 @@ from pydantic import BaseModel, ConfigDict
 from tubewatch.compare.register.along_track import (
     AlongTrackFit,
     AlongTrackParams,
+    ReferenceFixtures,
     background_cells,
     fit_along_track,
     on_background,
+    reference_fixtures,
 )
 from tubewatch.compare.register.global_init import fpfh_ransac
 from tubewatch.compare.register.icp import apply_transform, residual_rms, robust_icp
@@ -209,6 +212,7 @@ def register(
     T_init: NDArray[np.float64] | None = None,
     global_init: bool = False,
     reference_map: VoxelMap | None = None,
+    reference_line_spacing_m: float | None = None,
     on_progress: ProgressFn = no_progress,
 ) -> RegistrationResult:
     """Align ``comparison`` to ``reference``.
@@ -218,6 +222,7 @@ def register(
     global_init: no prior exists: the seed paper's FPFH + RANSAC gives the initial guess.
     reference_map: the reference's voxel map at ``voxel_size_m`` with covariances, when the
         caller has it already (the pipeline shares it with detection).
+    reference_line_spacing_m: the reference's line spacing, when the caller has it already.
     """
     ref = reference.finite().points.astype(np.float64)
     cmp = comparison.finite().points.astype(np.float64)
@@ -234,7 +239,9 @@ def register(
     on_progress(0.05, "register: downsample")
     if reference_map is None:
         reference_map = build_voxel_map(ref, params.voxel_size_m, with_covariance=True)
-    spacing_ref = estimate_line_spacing(ref)
+    spacing_ref = (
+        estimate_line_spacing(ref) if reference_line_spacing_m is None else reference_line_spacing_m
+    )
     pooled = spacing_ref > params.pooled_planes_above_spacing_m
     planes = fit_planes(reference_map, min_points=4, pooled=pooled)
     if int(planes.well_defined.sum()) < 50:
@@ -332,6 +339,11 @@ class _AlongTrackContext:
     params: AlongTrackParams
     reference_line_spacing_m: float
 
+    @cached_property
+    def fixtures(self) -> ReferenceFixtures:
+        """The reference's fixtures, the same at every step."""
+        return reference_fixtures(self.ref, self.params, self.reference_line_spacing_m)
+
     def step(self, T: NDArray[np.float64]) -> tuple[NDArray[np.float64], AlongTrackFit]:
         """T with x, scale and shears fixed from the fixtures; where they cannot fix x, with
         the encoder's x (ICP's x is no evidence either)."""
@@ -342,6 +354,7 @@ class _AlongTrackContext:
             self.params,
             reference_line_spacing_m=self.reference_line_spacing_m,
             comparison_line_spacing_m=estimate_line_spacing(moved),
+            prepared=self.fixtures,
         )
         if fit.fixed:
             return fit.matrix() @ T, fit

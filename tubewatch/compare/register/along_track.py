@@ -236,6 +236,53 @@ def _in_footprint(
     return points_by_x[a:b][np.isin(key, near)]
 
 
+@dataclass(frozen=True, eq=False)
+class ReferenceFixtures:
+    """The reference's side of :func:`measure_shifts`, which does not depend on the
+    comparison's transform: prepared once per registration, used by every along-track step.
+
+    background: keys of the tube's cross-section cells; R (K, 3): the dense structure off it;
+    n: the number of fixtures; R_sorted, ryz: R by x and their cells; by_label, bounds: R's
+    points grouped by fixture (fixture k: ``R[by_label[bounds[k]:bounds[k + 1]]]``)."""
+
+    background: NDArray[np.int64]
+    R: NDArray[np.float64]
+    n: int
+    R_sorted: NDArray[np.float64]
+    ryz: NDArray[np.int64]
+    by_label: NDArray[np.intp]
+    bounds: NDArray[np.intp]
+
+
+def reference_fixtures(
+    ref: NDArray[np.float64], params: AlongTrackParams, reference_line_spacing_m: float
+) -> ReferenceFixtures:
+    """The reference's fixtures: connected voxels of its dense structure off the tube's
+    constant cross-section; along x a voxel spans more than a line spacing, so that the lines
+    on one fixture join into one."""
+    from scipy import ndimage
+
+    s_r = reference_line_spacing_m
+    ref = _subsample(ref, 1_500_000, 1)
+    background = background_cells(ref, params)
+    R = ref[structure_mask(ref, background, params)]
+    if len(R) < 12:
+        empty = np.zeros(0, np.intp)
+        return ReferenceFixtures(background, R, 0, R, np.zeros((0, 2), np.int64), empty, empty)
+    cell = params.cell_m
+    v = np.floor(R / np.array([max(cell, 1.6 * s_r), cell, cell])).astype(np.int64)
+    v -= v.min(axis=0)
+    grid = np.zeros(tuple(int(d) for d in v.max(axis=0) + 1), dtype=bool)
+    grid[v[:, 0], v[:, 1], v[:, 2]] = True
+    comp, n = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+    label = comp[v[:, 0], v[:, 1], v[:, 2]] - 1
+    R_sorted = R[np.argsort(R[:, 0])]
+    ryz = np.floor(R_sorted[:, 1:] / cell).astype(np.int64)
+    by_label = np.argsort(label, kind="stable")
+    bounds = np.searchsorted(label[by_label], np.arange(n + 1))
+    return ReferenceFixtures(background, R, int(n), R_sorted, ryz, by_label, bounds)
+
+
 def measure_shifts(
     ref: NDArray[np.float64],
     cmp_in_ref: NDArray[np.float64],
@@ -243,6 +290,7 @@ def measure_shifts(
     *,
     reference_line_spacing_m: float,
     comparison_line_spacing_m: float,
+    prepared: ReferenceFixtures | None = None,
 ) -> list[Measurement]:
     """Per fixture, the along-track shifts its two ends allow in both scans.
 
@@ -252,31 +300,20 @@ def measure_shifts(
     line before the first on the fixture and at or before that first line; likewise in the
     comparison, shifted. So does its end. The shifts all four bounds allow are the
     measurement, widened by ``edge_margin_m`` and a quarter line spacing (a grazing line may or
-    may not return from the fixture)."""
-    from scipy import ndimage
-
+    may not return from the fixture). ``prepared``: :func:`reference_fixtures` of ``ref``
+    with these params and spacing, when the caller has it."""
     s_r, s_c = reference_line_spacing_m, comparison_line_spacing_m
-    ref = _subsample(ref, 1_500_000, 1)
+    fx = prepared if prepared is not None else reference_fixtures(ref, params, s_r)
     cmp = _subsample(cmp_in_ref, 1_500_000, 2)
-    background = background_cells(ref, params)
-    R = ref[structure_mask(ref, background, params)]
-    C = cmp[structure_mask(cmp, background, params)]
+    R, n = fx.R, fx.n
+    C = cmp[structure_mask(cmp, fx.background, params)]
     if len(R) < 12 or len(C) < 12:
         return []
     cell = params.cell_m
-    # Fixtures: connected voxels of the reference's structure; along x a voxel spans more than
-    # a line spacing, so that the lines on one fixture join into one.
-    v = np.floor(R / np.array([max(cell, 1.6 * s_r), cell, cell])).astype(np.int64)
-    v -= v.min(axis=0)
-    grid = np.zeros(tuple(int(d) for d in v.max(axis=0) + 1), dtype=bool)
-    grid[v[:, 0], v[:, 1], v[:, 2]] = True
-    comp, n = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
-    label = comp[v[:, 0], v[:, 1], v[:, 2]] - 1
-    R_sorted, C_sorted = R[np.argsort(R[:, 0])], C[np.argsort(C[:, 0])]
-    ryz = np.floor(R_sorted[:, 1:] / cell).astype(np.int64)
+    R_sorted, C_sorted = fx.R_sorted, C[np.argsort(C[:, 0])]
+    ryz = fx.ryz
     cyz = np.floor(C_sorted[:, 1:] / cell).astype(np.int64)
-    by_label = np.argsort(label, kind="stable")
-    bounds = np.searchsorted(label[by_label], np.arange(n + 1))
+    by_label, bounds = fx.by_label, fx.bounds
     margin = params.edge_margin_m + 0.25 * max(s_r, s_c)
     out: list[Measurement] = []
     for k in range(n):
@@ -429,13 +466,16 @@ def fit_along_track(
     *,
     reference_line_spacing_m: float,
     comparison_line_spacing_m: float,
+    prepared: ReferenceFixtures | None = None,
 ) -> AlongTrackFit:
-    """Measure the fixtures' end intervals and fit the along-track correction."""
+    """Measure the fixtures' end intervals and fit the along-track correction (``prepared``:
+    see :func:`measure_shifts`)."""
     found = measure_shifts(
         ref,
         cmp_in_ref,
         params,
         reference_line_spacing_m=reference_line_spacing_m,
         comparison_line_spacing_m=comparison_line_spacing_m,
+        prepared=prepared,
     )
     return fit_shifts(found, params)
