@@ -25,6 +25,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 
+from tubewatch.scan.types import finite_rows
+
 
 class EnvelopeParams(BaseModel):
     """The vehicle's clearance envelope: a circle in the cross-section, metres, segment frame."""
@@ -197,7 +199,7 @@ def analyse_tube(
 ) -> TubeProfile:
     """Profiles of the reference cloud (N, 3), metres, segment-local frame."""
     pts = np.asarray(points, dtype=np.float64)
-    pts = pts[np.isfinite(pts).all(axis=1)]
+    pts = pts[finite_rows(pts)]
     x0, x1 = float(pts[:, 0].min()), float(pts[:, 0].max())
     n_steps = max(1, int(np.floor((x1 - x0) / params.step_m)))
     edges = x0 + np.arange(n_steps + 1) * (x1 - x0) / n_steps

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from tubewatch.scan.geometry import ScannerGeometry
 from tubewatch.scan.lines import estimate_line_spacing
-from tubewatch.scan.types import PointCloud
+from tubewatch.scan.types import PointCloud, finite_rows
 
 MAX_UNIFORMITY = 0.05
 """Above this relative spread of the steps at the best axis the estimate is not trusted: the
@@ -180,7 +180,7 @@ def _refine(
 def estimate_axis(points: NDArray[np.floating], *, seed: int = 0) -> AxisEstimate:
     """The scanner's axis from a scan's points (N, 3), metres, in the order they were stored."""
     pts = np.asarray(points, dtype=np.float64)
-    pts = pts[np.isfinite(pts).all(axis=1)]
+    pts = pts[finite_rows(pts)]
     if len(pts) < 1000:
         return AxisEstimate((0.0, 0.0), FAILED_SIGMA_M, np.inf, 0.0, "failed", 0)
     yz = pts[:, 1:]

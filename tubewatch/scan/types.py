@@ -59,6 +59,16 @@ Vector3 = tuple[float, float, float]
 """A point or extent (x, y, z), metres, as results and JSON hold it."""
 
 
+def finite_rows(points: NDArray[np.floating]) -> NDArray[np.bool_]:
+    """(N,) True where all three coordinates of points (N, 3) are finite (column by column:
+    numpy reduces rows of three several times slower)."""
+    if points.ndim != 2 or points.shape[1] != 3:
+        return np.asarray(np.isfinite(points).all(axis=1))
+    return np.asarray(
+        np.isfinite(points[:, 0]) & np.isfinite(points[:, 1]) & np.isfinite(points[:, 2])
+    )
+
+
 def as_vector3(v: NDArray[np.floating]) -> Vector3:
     """The (3,) array ``v`` as a :data:`Vector3` of Python floats."""
     return (float(v[0]), float(v[1]), float(v[2]))
@@ -110,7 +120,7 @@ class PointCloud:
     @property
     def finite_mask(self) -> NDArray[np.bool_]:
         """(N,) True where all three coordinates are finite."""
-        return np.asarray(np.isfinite(self.points).all(axis=1))
+        return finite_rows(self.points)
 
     def select(self, mask_or_index: NDArray[np.bool_] | NDArray[np.integer]) -> PointCloud:
         """A new unorganised cloud of the selected points, fields carried along."""
