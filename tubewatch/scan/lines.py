@@ -17,7 +17,7 @@ def estimate_line_spacing(points: NDArray[np.float64]) -> float:
     """
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) > 600_000:
-        pts = pts[np.random.default_rng(7).integers(0, len(pts), 600_000)]
+        pts = np.take(pts, np.random.default_rng(7).integers(0, len(pts), 600_000), axis=0)
     # One 40 degree sector about the cross-section's middle: a line sweeps it in a ninth of a
     # rotation, so its points there share nearly one x even on a 360 degree scanner.
     c = np.median(pts[:, 1:], axis=0)

@@ -366,7 +366,7 @@ def _subsample(points: NDArray[np.float64], n_max: int, seed: int = 0) -> NDArra
     permutation of the whole cloud, and a repeat now and then changes nothing here)."""
     if len(points) <= n_max:
         return points
-    return points[np.random.default_rng(seed).integers(0, len(points), n_max)]
+    return np.take(points, np.random.default_rng(seed).integers(0, len(points), n_max), axis=0)
 
 
 def _keep_prior_along_x(

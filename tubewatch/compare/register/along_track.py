@@ -184,7 +184,8 @@ def on_background(
 def _subsample(points: NDArray[np.float64], n_max: int, seed: int) -> NDArray[np.float64]:
     if len(points) <= n_max:
         return points
-    return points[np.random.default_rng(seed).integers(0, len(points), n_max)]
+    # np.take: the same rows as points[idx], gathered several times faster.
+    return np.take(points, np.random.default_rng(seed).integers(0, len(points), n_max), axis=0)
 
 
 def _line_positions(x: NDArray[np.float64], spacing_m: float) -> NDArray[np.float64]:
