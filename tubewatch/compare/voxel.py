@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 _BITS = 21
 _OFFSET = 1 << (_BITS - 1)
@@ -153,6 +154,14 @@ class Planes:
     well_defined: NDArray[np.bool_]
     centres: NDArray[np.float64]
     """(V, 3) a point on each plane: the voxel's centroid, or the pooled one."""
+    _trees: list[cKDTree] = field(default_factory=list, repr=False)
+
+    def well_defined_tree(self) -> cKDTree:
+        """KD-tree of the well-defined planes' centres (``centres[well_defined]``), built once:
+        registration's ICP passes and its residual all search it."""
+        if not self._trees:
+            self._trees.append(cKDTree(self.centres[self.well_defined]))
+        return self._trees[0]
 
 
 _NEIGHBOURS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)])

@@ -301,6 +301,7 @@ def register(
         planes.normals[planes.well_defined],
         apply_transform(T, cmp_patches.means[full]),
         params.final_correspondence_m,
+        planes.well_defined_tree(),
     )
     # What of that RMS is misalignment: remove the noise a patch centroid keeps (sigma^2 / n).
     sigma = float(np.median(planes.sigma_m[planes.well_defined]))

@@ -34,13 +34,20 @@ class _IcpOutcome:
     eigenvalues: NDArray[np.float64]
 
 
+_CHUNK = 1 << 16
+
+
 def apply_transform(T: NDArray[np.float64], points: NDArray[np.floating]) -> NDArray[np.float64]:
     """T (4, 4) applied to points (N, 3). Written out per column: numpy's matmul of an
-    (N, 3) array with a strided 3x3 was ten times slower here."""
+    (N, 3) array with a strided 3x3 was ten times slower here; in blocks of rows, so the
+    temporaries stay in cache (twice as fast on a full scan, the same arithmetic)."""
     out = np.empty((len(points), 3), dtype=np.float64)
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    for i in range(3):
-        out[:, i] = T[i, 0] * x + T[i, 1] * y + T[i, 2] * z + T[i, 3]
+    for start in range(0, len(points), _CHUNK):
+        block = points[start : start + _CHUNK]
+        o = out[start : start + _CHUNK]
+        x, y, z = block[:, 0], block[:, 1], block[:, 2]
+        for i in range(3):
+            o[:, i] = T[i, 0] * x + T[i, 1] * y + T[i, 2] * z + T[i, 3]
     return out
 
 
@@ -78,7 +85,7 @@ def robust_icp(
     well = planes.well_defined
     target = planes.centres[well]
     normals = planes.normals[well]
-    tree = cKDTree(target)
+    tree = planes.well_defined_tree()
     coarse = source[::5]
     centre = target.mean(axis=0)
     # Lever arms: a rotation about x moves points by its angle times their distance from x.
@@ -197,8 +204,13 @@ def residual_rms(
     normals: NDArray[np.float64],
     moved: NDArray[np.float64],
     gate_m: float,
+    tree: cKDTree | None = None,
 ) -> tuple[float, int]:
-    dist, idx = cKDTree(target).query(moved, k=1, distance_upper_bound=gate_m, workers=-1)
+    """RMS point-to-plane residual (and inlier count) of ``moved`` (M, 3) against the nearest
+    of the planes ``target``, ``normals`` (K, 3) within ``gate_m``; ``tree``: a KD-tree of
+    ``target`` when the caller has one."""
+    tree = cKDTree(target) if tree is None else tree
+    dist, idx = tree.query(moved, k=1, distance_upper_bound=gate_m, workers=-1)
     ok = np.isfinite(dist)
     if not ok.any():
         return float("nan"), 0
