@@ -77,24 +77,25 @@ class VoxelMap:
 _DENSE_CELLS_MAX = 48_000_000
 
 
-def _group(coords: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
-    """Occupied voxels (V, 3), sorted lexicographically, and each point's voxel index (N,).
+def _group(coords: list[NDArray[np.int64]]) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
+    """Occupied voxels (V, 3), sorted lexicographically, and each point's voxel index (N,),
+    from the points' voxel indices as three columns (N,) each.
 
     Where the occupied box is small enough (a tube segment at centimetre voxels is), a dense
     lookup table replaces sorting: two passes over the points and no O(N log N) step.
     """
-    lo = coords.min(axis=0)
-    c = coords - lo
-    dims = c.max(axis=0) + 1
+    lo = np.array([col.min() for col in coords])
+    c = [col - lo[k] for k, col in enumerate(coords)]
+    dims = np.array([ck.max() for ck in c]) + 1
     n_cells = int(np.prod(dims.astype(np.float64)))
     if n_cells <= _DENSE_CELLS_MAX:
-        lin = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
+        lin = (c[0] * dims[1] + c[1]) * dims[2] + c[2]
         occupied = np.flatnonzero(np.bincount(lin, minlength=n_cells))
         lut = np.full(n_cells, -1, dtype=np.intp)
         lut[occupied] = np.arange(len(occupied))
         vox = np.stack(np.unravel_index(occupied, tuple(int(d) for d in dims)), axis=1) + lo
         return vox.astype(np.int64), lut[lin]
-    keys = pack_keys(coords)
+    keys = pack_keys(np.stack(coords, axis=1))
     ukeys, inverse = np.unique(keys, return_inverse=True)
     return unpack_keys(ukeys), inverse.astype(np.intp)
 
@@ -119,15 +120,16 @@ def build_voxel_map(
             np.zeros(0, np.intp),
             size,
         )
-    coords = np.floor(pts * (1.0 / size).astype(pts.dtype)).astype(np.int64)
+    # Column by column: contiguous (N,) arrays instead of strided (N, 3) temporaries, the
+    # same arithmetic element by element.
+    inv = (1.0 / size).astype(pts.dtype)
+    coords = [np.floor(pts[:, k] * inv[k]).astype(np.int64) for k in range(3)]
     vox, point_voxel = _group(coords)
     n_vox = len(vox)
     counts = np.bincount(point_voxel, minlength=n_vox).astype(np.int64)
     # Statistics relative to each voxel's corner keep float64 sums exact enough far from 0.
-    q = pts.astype(np.float64) - coords * size
-    sums = np.stack(
-        [np.bincount(point_voxel, weights=q[:, k], minlength=n_vox) for k in range(3)], 1
-    )
+    q = [pts[:, k].astype(np.float64) - coords[k] * size[k] for k in range(3)]
+    sums = np.stack([np.bincount(point_voxel, weights=q[k], minlength=n_vox) for k in range(3)], 1)
     n = counts[:, None].astype(np.float64)
     local_mean = sums / n
     means = local_mean + vox * size
@@ -136,7 +138,7 @@ def build_voxel_map(
         covs = np.empty((n_vox, 3, 3))
         for i in range(3):
             for j in range(i, 3):
-                m = np.bincount(point_voxel, weights=q[:, i] * q[:, j], minlength=n_vox) / n[:, 0]
+                m = np.bincount(point_voxel, weights=q[i] * q[j], minlength=n_vox) / n[:, 0]
                 covs[:, i, j] = covs[:, j, i] = m - local_mean[:, i] * local_mean[:, j]
     return VoxelMap(pack_keys(vox), vox, counts, means, covs, point_voxel, size)
 
