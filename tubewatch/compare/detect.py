@@ -206,8 +206,9 @@ def _deviation_to_planes(
         hit = np.isfinite(dist)
         vox_plane[rest[hit]] = usable[nearest[hit]]
         found[rest[hit]] = True
-    per_point_plane = vox_plane[own.point_voxel]
-    n = planes.normals[per_point_plane]
-    mu = planes.centres[per_point_plane]
+    per_point_plane = np.take(vox_plane, own.point_voxel)
+    # np.take: the rows fancy indexing gives, gathered several times faster.
+    n = np.take(planes.normals, per_point_plane, axis=0)
+    mu = np.take(planes.centres, per_point_plane, axis=0)
     d = np.einsum("ij,ij->i", n, points - mu)
     return np.where(found[own.point_voxel], d, np.nan).astype(np.float32)
