@@ -103,11 +103,14 @@ def build_range_image(
     ix = np.floor((points[:, 0] - x0_m) / bin_x_m).astype(np.int64)
     ia = np.floor((theta + np.pi) / ba).astype(np.int64) % n_a
     ok = (ix >= 0) & (ix < n_x)
-    flat = ix[ok] * n_a + ia[ok]
+    x = points[:, 0]
+    if not ok.all():  # the pipeline's x range holds every point: no copies then
+        ix, ia, rng, x = ix[ok], ia[ok], rng[ok], x[ok]
+    flat = ix * n_a + ia
     size = n_x * n_a
     counts = np.bincount(flat, minlength=size).reshape(n_x, n_a)
-    sums = np.bincount(flat, weights=rng[ok], minlength=size).reshape(n_x, n_a)
-    xs = np.bincount(flat, weights=points[ok, 0], minlength=size).reshape(n_x, n_a)
+    sums = np.bincount(flat, weights=rng, minlength=size).reshape(n_x, n_a)
+    xs = np.bincount(flat, weights=x, minlength=size).reshape(n_x, n_a)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(counts > 0, sums / counts, np.nan).astype(np.float32)
         mean_x = np.where(counts > 0, xs / counts, np.nan).astype(np.float32)
