@@ -187,11 +187,11 @@ def pooled_moments(
     s2 = np.zeros((len(vmap), 3, 3))
     for off in _NEIGHBOURS:
         idx = vmap.lookup(pack_keys(vmap.coords + off))
-        ok = idx >= 0
-        j = idx[ok]
-        cnt[ok] += n[j]
-        s1[ok] += n[j, None] * vmap.means[j]
-        s2[ok] += n[j, None, None] * second[j]
+        rows = np.flatnonzero(idx >= 0)  # voxels with this neighbour; rows, not a mask: faster
+        j = idx[rows]
+        cnt[rows] += n[j]
+        s1[rows] += n[j, None] * np.take(vmap.means, j, axis=0)
+        s2[rows] += n[j, None, None] * np.take(second, j, axis=0)
     mean = s1 / cnt[:, None]
     cov = s2 / cnt[:, None, None] - mean[:, :, None] * mean[:, None, :]
     return cnt, mean, cov
