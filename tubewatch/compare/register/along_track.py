@@ -195,8 +195,13 @@ def _line_positions(x: NDArray[np.float64], spacing_m: float) -> NDArray[np.floa
     xs = np.sort(x)
     if len(xs) == 0:
         return xs
-    groups = np.split(xs, np.flatnonzero(np.diff(xs) > 0.45 * spacing_m) + 1)
-    pos = np.array([float(np.median(g)) for g in groups if len(g) >= 2])
+    # Each line's median, from the sorted run: its middle point, or the mean of the middle
+    # two (what np.median computes, without a call per line).
+    start = np.r_[0, np.flatnonzero(np.diff(xs) > 0.45 * spacing_m) + 1]
+    size = np.diff(np.r_[start, len(xs)])
+    start, size = start[size >= 2], size[size >= 2]
+    lo, hi = xs[start + (size - 1) // 2], xs[start + size // 2]
+    pos: NDArray[np.float64] = np.where(size % 2 == 1, lo, (lo + hi) / 2)
     if len(pos) < 2:
         return pos
     gap = np.diff(pos)
