@@ -137,8 +137,10 @@ class AlongTrackFit:
 
 
 def _cell_keys(points: NDArray[np.float64], cell_m: float) -> NDArray[np.int64]:
-    yz = np.floor(points[:, 1:] / cell_m).astype(np.int64) + (1 << 20)
-    return (yz[:, 0] << 21) | yz[:, 1]
+    # Column by column: no strided (N, 2) temporaries, the same values.
+    y = np.floor(points[:, 1] / cell_m).astype(np.int64) + (1 << 20)
+    z = np.floor(points[:, 2] / cell_m).astype(np.int64) + (1 << 20)
+    return (y << 21) | z
 
 
 def background_cells(ref: NDArray[np.float64], params: AlongTrackParams) -> NDArray[np.int64]:
