@@ -125,16 +125,18 @@ def robust_icp(
         if ok.sum() < 50:
             break
         p = moved[ok] - centre
-        q = q_all[idx[ok]] - centre
-        n = n_all[idx[ok]]
+        pick = idx[ok]
+        q = np.take(q_all, pick, axis=0) - centre
+        n = np.take(n_all, pick, axis=0)
         r = np.einsum("ij,ij->i", n, p - q)
         w = 1.0 / (1.0 + (r / scale_k) ** 2) ** 2
         cols = [np.cross(p, n), n]
         if n_params == 7:
             cols.append((n[:, 0] * p[:, 0])[:, None])
         J = np.hstack(cols) * D
-        H = (J * w[:, None]).T @ J
-        g = (J * w[:, None]).T @ r
+        Jw = J * w[:, None]
+        H = Jw.T @ J
+        g = Jw.T @ r
         delta, evals, degenerate = _solve_with_degeneracy(H, g, float(w.sum()), params)
         delta = delta * D
         dR = _rotation(delta[:3])
