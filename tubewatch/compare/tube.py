@@ -199,7 +199,9 @@ def analyse_tube(
 ) -> TubeProfile:
     """Profiles of the reference cloud (N, 3), metres, segment-local frame."""
     pts = np.asarray(points, dtype=np.float64)
-    pts = pts[finite_rows(pts)]
+    finite = finite_rows(pts)
+    if not finite.all():  # a copy only where there is something to drop
+        pts = pts[finite]
     x0, x1 = float(pts[:, 0].min()), float(pts[:, 0].max())
     n_steps = max(1, int(np.floor((x1 - x0) / params.step_m)))
     edges = x0 + np.arange(n_steps + 1) * (x1 - x0) / n_steps

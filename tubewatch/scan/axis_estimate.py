@@ -180,7 +180,9 @@ def _refine(
 def estimate_axis(points: NDArray[np.floating], *, seed: int = 0) -> AxisEstimate:
     """The scanner's axis from a scan's points (N, 3), metres, in the order they were stored."""
     pts = np.asarray(points, dtype=np.float64)
-    pts = pts[finite_rows(pts)]
+    finite = finite_rows(pts)
+    if not finite.all():  # a copy only where there is something to drop
+        pts = pts[finite]
     if len(pts) < 1000:
         return AxisEstimate((0.0, 0.0), FAILED_SIGMA_M, np.inf, 0.0, "failed", 0)
     yz = pts[:, 1:]
