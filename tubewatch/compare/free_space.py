@@ -146,6 +146,7 @@ def _bracket_test(
     short = np.zeros(len(queries))
     qx = queries[:, 0]
     base = _base_bins(image, params)
+    beyond, short_of = rng + tol_m, rng - tol_m  # the same sums in every pass, formed once
     for da in range(-int(wa.max()), int(wa.max()) + 1):
         use = np.abs(da) <= wa
         core = abs(da) <= base
@@ -163,11 +164,11 @@ def _bracket_test(
             if not core:
                 # Beyond the base window, where only the axis's uncertainty reaches: any
                 # surface there may be the one this ray would have met.
-                short += np.where(c > 0, np.where(m <= rng + tol_m, c, 0.0), 0.0)
+                short += np.where(c > 0, np.where(m <= beyond, c, 0.0), 0.0)
                 continue
             side_total[side] += c
-            side_through[side] += np.where(c > 0, np.where(m > rng + tol_m, c, 0.0), 0.0)
-            reach += np.where(c > 0, np.where(m > rng - tol_m, c, 0.0), 0.0)
+            side_through[side] += np.where(c > 0, np.where(m > beyond, c, 0.0), 0.0)
+            reach += np.where(c > 0, np.where(m > short_of, c, 0.0), 0.0)
             total_all += c
     enough = (side_total >= params.min_ray_returns).all(axis=0)
     frac = (side_through >= params.min_free_fraction * np.maximum(side_total, 1)).all(axis=0)
