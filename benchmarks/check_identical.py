@@ -5,15 +5,21 @@ Three steps, each run by the checkout's own interpreter (the one whose ``tubewat
 1. ``pairs DIR``: simulate the inputs once and write them to DIR (npz), so both checkouts
    compare the very same clouds: the speed benchmark's corridor pair, the families' tuning
    seeds 3, 11 and 27, and the validation pairs (read from their PCD files at ``save`` time);
-2. ``save DIR OUT [NAME ...]``: run ``compare`` on every input or the named ones (each with
-   the scanner geometry given and estimated, as the benchmarks do) and pickle every output:
+2. ``save DIR OUT [NAME ...]``: run ``compare`` on every input or the named ones (the speed
+   pair as the speed benchmark runs it, with no geometry given; the others with the scanner
+   geometry given and estimated, as their benchmarks do) and pickle every output:
    registration, anomalies, tube profile, per-point arrays, the change result, geometries
    (not the timings);
 3. ``diff A B``: compare the cases of save B with save A exactly (``np.array_equal``; NaN
    equals NaN, nothing else is forgiven). Exit status 1 on any difference.
 
-Run: ``python benchmarks/check_identical.py pairs /tmp/pairs`` (a script, not ``-m``, so another
-checkout's interpreter can run this file and still import its own ``tubewatch``).
+Run as a script, not with ``-m``, so another checkout's interpreter can run this file and still
+import its own ``tubewatch``::
+
+    OTHER/.venv/bin/python benchmarks/check_identical.py pairs PAIRS
+    OTHER/.venv/bin/python benchmarks/check_identical.py save PAIRS before.pkl
+    .venv/bin/python benchmarks/check_identical.py save PAIRS after.pkl
+    .venv/bin/python benchmarks/check_identical.py diff before.pkl after.pkl
 """
 
 from __future__ import annotations
