@@ -103,11 +103,14 @@ def build_range_image(
     ix = np.floor((points[:, 0] - x0_m) / bin_x_m).astype(np.int64)
     ia = np.floor((theta + np.pi) / ba).astype(np.int64) % n_a
     ok = (ix >= 0) & (ix < n_x)
-    flat = ix[ok] * n_a + ia[ok]
+    x = points[:, 0]
+    if not ok.all():  # the pipeline's x range holds every point: no copies then
+        ix, ia, rng, x = ix[ok], ia[ok], rng[ok], x[ok]
+    flat = ix * n_a + ia
     size = n_x * n_a
     counts = np.bincount(flat, minlength=size).reshape(n_x, n_a)
-    sums = np.bincount(flat, weights=rng[ok], minlength=size).reshape(n_x, n_a)
-    xs = np.bincount(flat, weights=points[ok, 0], minlength=size).reshape(n_x, n_a)
+    sums = np.bincount(flat, weights=rng, minlength=size).reshape(n_x, n_a)
+    xs = np.bincount(flat, weights=x, minlength=size).reshape(n_x, n_a)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(counts > 0, sums / counts, np.nan).astype(np.float32)
         mean_x = np.where(counts > 0, xs / counts, np.nan).astype(np.float32)
@@ -143,6 +146,7 @@ def _bracket_test(
     short = np.zeros(len(queries))
     qx = queries[:, 0]
     base = _base_bins(image, params)
+    beyond, short_of = rng + tol_m, rng - tol_m  # the same sums in every pass, formed once
     for da in range(-int(wa.max()), int(wa.max()) + 1):
         use = np.abs(da) <= wa
         core = abs(da) <= base
@@ -160,11 +164,11 @@ def _bracket_test(
             if not core:
                 # Beyond the base window, where only the axis's uncertainty reaches: any
                 # surface there may be the one this ray would have met.
-                short += np.where(c > 0, np.where(m <= rng + tol_m, c, 0.0), 0.0)
+                short += np.where(c > 0, np.where(m <= beyond, c, 0.0), 0.0)
                 continue
             side_total[side] += c
-            side_through[side] += np.where(c > 0, np.where(m > rng + tol_m, c, 0.0), 0.0)
-            reach += np.where(c > 0, np.where(m > rng - tol_m, c, 0.0), 0.0)
+            side_through[side] += np.where(c > 0, np.where(m > beyond, c, 0.0), 0.0)
+            reach += np.where(c > 0, np.where(m > short_of, c, 0.0), 0.0)
             total_all += c
     enough = (side_total >= params.min_ray_returns).all(axis=0)
     frac = (side_through >= params.min_free_fraction * np.maximum(side_total, 1)).all(axis=0)

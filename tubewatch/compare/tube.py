@@ -25,6 +25,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 
+from tubewatch.scan.types import finite_rows
+
 
 class EnvelopeParams(BaseModel):
     """The vehicle's clearance envelope: a circle in the cross-section, metres, segment frame."""
@@ -197,7 +199,9 @@ def analyse_tube(
 ) -> TubeProfile:
     """Profiles of the reference cloud (N, 3), metres, segment-local frame."""
     pts = np.asarray(points, dtype=np.float64)
-    pts = pts[np.isfinite(pts).all(axis=1)]
+    finite = finite_rows(pts)
+    if not finite.all():  # a copy only where there is something to drop
+        pts = pts[finite]
     x0, x1 = float(pts[:, 0].min()), float(pts[:, 0].max())
     n_steps = max(1, int(np.floor((x1 - x0) / params.step_m)))
     edges = x0 + np.arange(n_steps + 1) * (x1 - x0) / n_steps
@@ -216,9 +220,9 @@ def analyse_tube(
         sel = order[bounds[s] : bounds[s + 1]]
         if len(sel) < params.min_points:
             continue
+        if len(sel) > 20000:
+            sel = sel[:: len(sel) // 20000]  # thin before gathering: the same points
         yz = pts[sel, 1:]
-        if len(yz) > 20000:
-            yz = yz[:: len(yz) // 20000]
         c, r, inl = fit_circle(yz)
         res = np.linalg.norm(yz[inl] - c, axis=1) - r
         centres[s], diam[s], rms[s] = c, 2 * r, float(np.sqrt(np.mean(res**2)))

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from tubewatch.scan.geometry import ScannerGeometry
 from tubewatch.scan.lines import estimate_line_spacing
-from tubewatch.scan.types import PointCloud
+from tubewatch.scan.types import PointCloud, finite_rows
 
 MAX_UNIFORMITY = 0.05
 """Above this relative spread of the steps at the best axis the estimate is not trusted: the
@@ -59,8 +59,11 @@ def _spread(
     """Relative MAD and median of |steps| along ``axis`` (steps of 0 are ignored)."""
     s = np.abs(steps)
     s = np.where(s > 1e-9, s, np.nan)
-    m = np.nanmedian(s, axis=axis, keepdims=True)
-    mad = np.nanmedian(np.abs(s - m), axis=axis, keepdims=True)
+    # Without NaNs nanmedian is median (the same partition and mean), minus its Python loop
+    # over rows.
+    median = np.median if not np.isnan(s).any() else np.nanmedian
+    m = median(s, axis=axis, keepdims=True)
+    mad = median(np.abs(s - m), axis=axis, keepdims=True)
     m, mad = np.squeeze(m, axis), np.squeeze(mad, axis)
     return mad / np.maximum(m, 1e-12), m
 
@@ -177,7 +180,9 @@ def _refine(
 def estimate_axis(points: NDArray[np.floating], *, seed: int = 0) -> AxisEstimate:
     """The scanner's axis from a scan's points (N, 3), metres, in the order they were stored."""
     pts = np.asarray(points, dtype=np.float64)
-    pts = pts[np.isfinite(pts).all(axis=1)]
+    finite = finite_rows(pts)
+    if not finite.all():  # a copy only where there is something to drop
+        pts = pts[finite]
     if len(pts) < 1000:
         return AxisEstimate((0.0, 0.0), FAILED_SIGMA_M, np.inf, 0.0, "failed", 0)
     yz = pts[:, 1:]
