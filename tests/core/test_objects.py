@@ -46,8 +46,8 @@ def test_an_object_on_two_sparse_lines_is_one_group_whatever_the_lines_phase() -
     assert group_points(pts, changed, PARAMS, 4).n_groups == 2  # cubes: the lines split
     assert group_points(pts, changed, PARAMS, 4, line_spacing_m=0.05).n_groups == 1
     # Lines farther apart than the bridge are not joined: each stays a group of its own.
-    far = np.vstack([_line(6.40), _line(6.55)])
-    assert group_points(far, np.ones(len(far), bool), PARAMS, 4, line_spacing_m=0.15).n_groups == 2
+    far = np.vstack([_line(6.40), _line(6.49)])
+    assert group_points(far, np.ones(len(far), bool), PARAMS, 4, line_spacing_m=0.09).n_groups == 2
 
 
 def test_more_faces_of_a_displaced_object_join_it_rather_than_a_second_mark() -> None:

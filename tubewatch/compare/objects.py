@@ -30,10 +30,11 @@ class ObjectParams(BaseModel):
 
     cluster_voxel_m: float = 0.04
     """Changed points in touching voxels of this size form one group."""
-    bridge_lines_up_to_m: float = 0.10
+    bridge_lines_up_to_m: float = 0.06
     """Along x the voxels are at least 1.25 scan-line spacings long where lines are up to this
     far apart, so the same object seen on consecutive lines is one group whatever the lines'
-    phase (two lines 50 mm apart could fall in 4 cm voxels with an empty one between)."""
+    phase (two lines 50 mm apart could fall in 4 cm voxels with an empty one between). Not
+    beyond: lines 9 cm apart joined stray one-line groups into false two-line objects."""
     min_points: int = 15
     min_partner_points: int = 4
     """A smaller group still counts as the other half of a displacement (a move along x often
