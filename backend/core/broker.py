@@ -47,9 +47,9 @@ def make_celery(settings: Settings, main: str = "tubewatch") -> Celery:
         worker_prefetch_multiplier=1,
         worker_max_tasks_per_child=50,
         worker_hijack_root_logger=False,
-        # Remote control, events (Flower, Celery exporters) and the workers' heartbeat, gossip
-        # and mingle need fanout, which the SQLite broker lacks (python -m worker turns the
-        # last three off there).
+        # Remote control, events (Flower, Celery exporters) and the workers' heartbeat need
+        # fanout, which the SQLite broker lacks (python -m worker turns heartbeats off there;
+        # gossip and mingle it keeps off everywhere).
         worker_enable_remote_control=settings.uses_redis,
         worker_send_task_events=settings.uses_redis,
         task_send_sent_event=settings.uses_redis,
