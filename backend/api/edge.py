@@ -180,3 +180,13 @@ class SecurityHeaders:
             await send(message)
 
         await self.app(scope, receive, send_with_headers)
+
+
+def multipart_file_body(**fields: dict[str, Any]) -> dict[str, Any]:
+    """The OpenAPI ``requestBody`` of a route that streams a multipart upload itself (FastAPI
+    cannot see form fields it does not parse): a required binary ``file`` and ``fields``."""
+    properties = {"file": {"type": "string", "format": "binary"}, **fields}
+    schema = {"type": "object", "required": ["file"], "properties": properties}
+    return {
+        "requestBody": {"required": True, "content": {"multipart/form-data": {"schema": schema}}}
+    }

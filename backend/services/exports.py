@@ -108,7 +108,7 @@ def run_mcap(ctx: ServiceContext, run_id: str) -> RunExport:
     /scan sensor_msgs/msg/LaserScan, /odom nav_msgs/msg/Odometry (chainage as x), and the
     mount on /tf_static. 404 for an unknown run, 409 for one without odometry yet.
     """
-    from tubewatch.io.rosbag import write_rosbag_ros2
+    from tubewatch.io.rosbag import BagLayout, write_rosbag_ros2
 
     try:
         state = read_state(ctx, run_id)
@@ -154,10 +154,12 @@ def run_mcap(ctx: ServiceContext, run_id: str) -> RunExport:
             Path(tmp) / "bag",
             lines,
             odometry,
-            T_body_sensor=header.mount_matrix(),
+            BagLayout(
+                T_body_sensor=header.mount_matrix(),
+                min_range_m=header.sensor.min_range_m,
+                max_range_m=header.sensor.max_range_m,
+            ),
             storage="mcap",
-            min_range_m=header.sensor.min_range_m,
-            max_range_m=header.sensor.max_range_m,
         )
         (written,) = sorted(bag.glob("*.mcap"))
         target = kept if ended else ctx.storage.temp_path(".mcap")

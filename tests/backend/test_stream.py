@@ -304,7 +304,7 @@ def test_bad_frames_get_an_error_naming_the_problem_and_keep_what_was_stored(
 def test_a_rosbag_uploaded_over_rest_replays_to_the_cloud_of_the_direct_stream(
     served: tuple[Stack, Served, dict[str, str]], tmp_path: Path
 ) -> None:
-    from tubewatch.io.rosbag import write_rosbag_ros1
+    from tubewatch.io.rosbag import BagLayout, write_rosbag_ros1
     from tubewatch.simulate import simulate_run
 
     _, server, tokens = served
@@ -315,7 +315,10 @@ def test_a_rosbag_uploaded_over_rest_replays_to_the_cloud_of_the_direct_stream(
     sensor = SensorParams(mount=mount)
     run = simulate_run(SCENE, sensor, mover_params, 5)
     bag = write_rosbag_ros1(
-        tmp_path / "run.bag", run.lines, run.odometry, T_body_sensor=run.sensor.mount.as_matrix()
+        tmp_path / "run.bag",
+        run.lines,
+        run.odometry,
+        BagLayout(T_body_sensor=run.sensor.mount.as_matrix()),
     )
     with httpx.Client(base_url=server.base, timeout=120) as http:
         tube_direct, seg_direct = _tube(http, admin)

@@ -28,7 +28,7 @@ from apps.mover import (
     stream_run,
     stream_url,
 )
-from tubewatch.io.rosbag import write_rosbag_ros2
+from tubewatch.io.rosbag import BagLayout, write_rosbag_ros2
 from tubewatch.scan.assemble import assemble
 from tubewatch.scan.protocol import (
     EndOfRunFrame,
@@ -421,7 +421,7 @@ def test_a_rosbag_streams_to_the_server_and_assembles_like_the_bag(tmp_path: Pat
     lines, odometry = small_run(n_lines=30)
     T = np.eye(4)
     T[:3, 3] = (0.05, 0.0, 0.4)
-    bag = write_rosbag_ros2(tmp_path / "bag", lines, odometry, T_body_sensor=T)
+    bag = write_rosbag_ros2(tmp_path / "bag", lines, odometry, BagLayout(T_body_sensor=T))
 
     async def scenario() -> tuple[Any, FakeServer]:
         async with running(FakeServer(drop_after={77})) as server:

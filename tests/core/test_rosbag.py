@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from tubewatch.io.rosbag import (
     M_LASER_SENSOR,
+    BagLayout,
     RosbagError,
     read_rosbag,
     write_rosbag_ros1,
@@ -95,12 +96,12 @@ def test_a_written_bag_replays_to_the_same_run(tmp_path: Path, kind: str) -> Non
     lines, odometry = numpy_run()
     T = mount()
     # Receive times lag the stamps as over a wireless link: the reader must use the stamps.
-    options = {"T_body_sensor": T, "receive_delay_s": 0.07, "max_range_m": 8.0}
+    layout = BagLayout(T_body_sensor=T, receive_delay_s=0.07, max_range_m=8.0)
     if kind == "ros1":
-        path = write_rosbag_ros1(tmp_path / "run.bag", lines, odometry, **options)
+        path = write_rosbag_ros1(tmp_path / "run.bag", lines, odometry, layout)
     else:
         storage = "sqlite3" if kind == "sqlite3" else "mcap"
-        path = write_rosbag_ros2(tmp_path / "run", lines, odometry, storage=storage, **options)
+        path = write_rosbag_ros2(tmp_path / "run", lines, odometry, layout, storage=storage)
         if kind == "mcap-file":
             (path,) = path.glob("*.mcap")  # the storage file alone, without metadata.yaml
     run = read_rosbag(path)
@@ -117,7 +118,9 @@ def test_a_written_bag_replays_to_the_same_run(tmp_path: Path, kind: str) -> Non
 def test_replayed_bag_assembles_to_the_same_cloud(tmp_path: Path) -> None:
     lines, odometry = numpy_run(n_lines=40)
     T = mount()
-    path = write_rosbag_ros2(tmp_path / "run", lines, odometry, T_body_sensor=T, storage="mcap")
+    path = write_rosbag_ros2(
+        tmp_path / "run", lines, odometry, BagLayout(T_body_sensor=T), storage="mcap"
+    )
     run = read_rosbag(path)
     assert run.T_body_sensor is not None
     direct_params = AssembleParams(mount=MountParams(matrix=T.tolist()), pulse_rate_hz=18_000)
@@ -140,7 +143,9 @@ def test_a_simulated_run_replays_through_a_bag_to_the_same_cloud(tmp_path: Path)
         SceneParams(length_m=1.5), sensor, MoverParams(speed_mps=1.7, start_time_s=T0), seed=3
     )
     T = sensor.mount.as_matrix()
-    path = write_rosbag_ros1(tmp_path / "sim.bag", sim.lines, sim.odometry, T_body_sensor=T)
+    path = write_rosbag_ros1(
+        tmp_path / "sim.bag", sim.lines, sim.odometry, BagLayout(T_body_sensor=T)
+    )
     run = read_rosbag(path)
     assert_same_lines(run.lines, sim.lines)
     assert run.T_body_sensor is not None
@@ -184,7 +189,10 @@ def test_repeated_odometry_stamps_are_dropped_and_counted(tmp_path: Path) -> Non
 def test_topics_are_chosen_or_refused_by_name(tmp_path: Path) -> None:
     lines, odometry = numpy_run(n_lines=4)
     path = write_rosbag_ros2(
-        tmp_path / "bag", lines, odometry, scan_topic="/lidar/scan", odom_topic="/mover/odom"
+        tmp_path / "bag",
+        lines,
+        odometry,
+        BagLayout(scan_topic="/lidar/scan", odom_topic="/mover/odom"),
     )
     assert read_rosbag(path).scan_topic == "/lidar/scan"  # the only LaserScan topic
     assert read_rosbag(path, scan_topic="/lidar/scan", odom_topic="/mover/odom").lines

@@ -256,3 +256,28 @@ def read_exact(f: BinaryIO, size: int, what: str) -> bytes:
     if len(data) != size:
         raise PointCloudFormatError(f"{what} truncated: {len(data)} of {size} bytes")
     return data
+
+
+def parse_ascii_numbers(
+    text: NDArray[np.bytes_], target: np.dtype[Any], kind: str, name: str, type_name: str
+) -> NDArray[Any]:
+    """Tokens of an ASCII body (any shape) to numbers of ``target`` (native byte order).
+
+    Floats go through float64 (overflow to inf is let through: the coordinate checks refuse
+    it later); integers through int64 and are range-checked against ``target``. Errors read
+    ``"<kind>: bad value for <name> (<type_name>): ..."``, e.g. ``kind="PCD ascii data"``,
+    ``name="field 'z'"``, ``type_name="F4"``."""
+    target = target.newbyteorder("=")
+    try:
+        if target.kind == "f":
+            with np.errstate(over="ignore"):
+                return text.astype(np.float64).astype(target)
+        if target == np.uint64:
+            return text.astype(np.uint64)
+        wide = text.astype(np.int64)
+    except (ValueError, OverflowError) as err:
+        raise PointCloudFormatError(f"{kind}: bad value for {name} ({type_name}): {err}") from None
+    info = np.iinfo(target)
+    if wide.size and (wide.min() < info.min or wide.max() > info.max):
+        raise PointCloudFormatError(f"{kind}: {name} has values outside {type_name} range")
+    return wide.astype(target)

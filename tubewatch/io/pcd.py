@@ -32,6 +32,7 @@ from tubewatch.io._common import (
     format_origin_comment,
     localise,
     pack_rgb,
+    parse_ascii_numbers,
     parse_origin_comment,
     read_exact,
     read_head,
@@ -360,36 +361,25 @@ def _read_ascii(f: BinaryIO, header: PcdHeader, left: int) -> list[NDArray[Any]]
 
 def _parse_ascii(text: NDArray[np.bytes_], fld: PcdField) -> NDArray[Any]:
     """(N, COUNT) tokens of one field to values of the field's type."""
-    target = fld.dtype.newbyteorder("=")
-    try:
-        if fld.is_packed_colour and fld.type == "F":
-            # PCL writes packed float colours in ascii as the unsigned integer of their bits.
-            digits = np.char.isdigit(text)
-            bits = np.zeros(text.shape, dtype=np.uint32)
-            if digits.any():
-                as_int = text[digits].astype(np.uint64)
-                if (as_int > 0xFFFFFFFF).any():
-                    raise PointCloudFormatError(f"PCD ascii data: field {fld.name!r} out of range")
-                bits[digits] = as_int
-            if (~digits).any():
-                bits[~digits] = text[~digits].astype(np.float64).astype(np.float32).view(np.uint32)
-            return bits.view(np.float32)
-        if fld.type == "F":
-            with np.errstate(over="ignore"):
-                return text.astype(np.float64).astype(target)
-        if fld.type == "U" and fld.size == 8:
-            return text.astype(np.uint64)
-        wide = text.astype(np.int64)
-    except (ValueError, OverflowError) as err:
-        raise PointCloudFormatError(
-            f"PCD ascii data: bad value for field {fld.name!r} ({fld.type}{fld.size}): {err}"
-        ) from None
-    info = np.iinfo(target)
-    if wide.size and (wide.min() < info.min or wide.max() > info.max):
-        raise PointCloudFormatError(
-            f"PCD ascii data: field {fld.name!r} has values outside {fld.type}{fld.size} range"
+    name, type_name = f"field {fld.name!r}", f"{fld.type}{fld.size}"
+    if not (fld.is_packed_colour and fld.type == "F"):
+        return parse_ascii_numbers(text, fld.dtype, "PCD ascii data", name, type_name)
+    # PCL writes packed float colours in ascii as the unsigned integer of their bits.
+    digits = np.char.isdigit(text)
+    bits = np.zeros(text.shape, dtype=np.uint32)
+    if digits.any():
+        as_int = parse_ascii_numbers(
+            text[digits], np.dtype(np.uint64), "PCD ascii data", name, "U8"
         )
-    return wide.astype(target)
+        if (as_int > 0xFFFFFFFF).any():
+            raise PointCloudFormatError(f"PCD ascii data: field {fld.name!r} out of range")
+        bits[digits] = as_int
+    if (~digits).any():
+        as_float = parse_ascii_numbers(
+            text[~digits], np.dtype(np.float32), "PCD ascii data", name, type_name
+        )
+        bits[~digits] = as_float.view(np.uint32)
+    return bits.view(np.float32)
 
 
 def _assemble(header: PcdHeader, columns: list[NDArray[Any]]) -> LoadedCloud:

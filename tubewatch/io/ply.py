@@ -29,6 +29,7 @@ from tubewatch.io._common import (
     check_rgb_field,
     format_origin_comment,
     localise,
+    parse_ascii_numbers,
     parse_origin_comment,
     read_exact,
     read_head,
@@ -351,21 +352,7 @@ def _read_ascii(f: BinaryIO, header: PlyHeader) -> dict[str, NDArray[Any]]:
 
 def _parse_ascii(text: NDArray[np.bytes_], prop: PlyProperty) -> NDArray[Any]:
     target = np.dtype(prop.type)
-    try:
-        if target.kind == "f":
-            with np.errstate(over="ignore"):
-                return text.astype(np.float64).astype(target)
-        wide = text.astype(np.int64)
-    except (ValueError, OverflowError) as err:
-        raise PointCloudFormatError(
-            f"PLY ascii data: bad value for property {prop.name!r}: {err}"
-        ) from None
-    info = np.iinfo(target)
-    if wide.size and (wide.min() < info.min or wide.max() > info.max):
-        raise PointCloudFormatError(
-            f"PLY ascii data: property {prop.name!r} has values outside its type's range"
-        )
-    return wide.astype(target)
+    return parse_ascii_numbers(text, target, "PLY ascii data", f"property {prop.name!r}", prop.type)
 
 
 def _assemble(header: PlyHeader, vertex: dict[str, NDArray[Any]]) -> LoadedCloud:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import shutil
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -255,20 +255,7 @@ def _odometry(messages: list[Any], path: Path) -> tuple[Odometry, int]:
 
 
 def _messages(
-    typestore: Any,
-    lines: Sequence[ScanLine],
-    odometry: Odometry,
-    *,
-    T_body_sensor: NDArray[np.float64] | None,
-    scan_topic: str,
-    odom_topic: str,
-    laser_frame_id: str,
-    base_frame_id: str,
-    odom_frame_id: str,
-    min_range_m: float,
-    max_range_m: float,
-    receive_delay_s: float,
-    ros1: bool,
+    typestore: Any, lines: Sequence[ScanLine], odometry: Odometry, layout: BagLayout, *, ros1: bool
 ) -> Iterator[tuple[int, str, Any]]:
     """(receive time ns, topic, message) in receive-time order."""
     types = typestore.types
@@ -283,18 +270,18 @@ def _messages(
         return Header(stamp=stamp, frame_id=frame_id)
 
     def received(t_s: float) -> int:
-        return round((t_s + receive_delay_s) * 1e9)
+        return round((t_s + layout.receive_delay_s) * 1e9)
 
     events: list[tuple[int, int, str, Any]] = []
-    if T_body_sensor is not None:
-        T = np.asarray(T_body_sensor, dtype=np.float64) @ np.linalg.inv(M_LASER_SENSOR)
+    if layout.T_body_sensor is not None:
+        T = np.asarray(layout.T_body_sensor, dtype=np.float64) @ np.linalg.inv(M_LASER_SENSOR)
         x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
         Vector3 = types["geometry_msgs/msg/Vector3"]
         Quaternion = types["geometry_msgs/msg/Quaternion"]
         t0 = min([odometry.timestamps_s[0], *(line.timestamp_s for line in lines[:1])])
         tf = types["geometry_msgs/msg/TransformStamped"](
-            header=header(t0, base_frame_id, 0),
-            child_frame_id=laser_frame_id,
+            header=header(t0, layout.base_frame_id, 0),
+            child_frame_id=layout.laser_frame_id,
             transform=types["geometry_msgs/msg/Transform"](
                 translation=Vector3(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
                 rotation=Quaternion(x=x, y=y, z=z, w=w),
@@ -309,14 +296,14 @@ def _messages(
         ranges = np.asarray(line.ranges_m, dtype=np.float32)
         n = len(ranges)
         message = LaserScan(
-            header=header(line.timestamp_s, laser_frame_id, i),
+            header=header(line.timestamp_s, layout.laser_frame_id, i),
             angle_min=line.angle_min_rad,
             angle_max=line.angle_min_rad + max(n - 1, 0) * line.angle_increment_rad,
             angle_increment=line.angle_increment_rad,
             time_increment=line.time_increment_s or 0.0,
             scan_time=scan_time,
-            range_min=min_range_m,
-            range_max=max_range_m,
+            range_min=layout.min_range_m,
+            range_max=layout.max_range_m,
             ranges=ranges,
             intensities=(
                 np.asarray(line.intensities, dtype=np.float32)
@@ -324,7 +311,7 @@ def _messages(
                 else np.empty(0, np.float32)
             ),
         )
-        events.append((received(line.timestamp_s), 1, scan_topic, message))
+        events.append((received(line.timestamp_s), 1, layout.scan_topic, message))
 
     Point = types["geometry_msgs/msg/Point"]
     Quaternion = types["geometry_msgs/msg/Quaternion"]
@@ -340,8 +327,8 @@ def _messages(
             (1.0, 0.0, 0.0, 0.0) if odometry.attitude_wxyz is None else odometry.attitude_wxyz[i]
         )
         message = Odom(
-            header=header(float(t_s), odom_frame_id, i),
-            child_frame_id=base_frame_id,
+            header=header(float(t_s), layout.odom_frame_id, i),
+            child_frame_id=layout.base_frame_id,
             pose=types["geometry_msgs/msg/PoseWithCovariance"](
                 pose=Pose(
                     position=Point(x=float(chainage), y=0.0, z=0.0),
@@ -353,7 +340,7 @@ def _messages(
                 twist=Twist(linear=zero, angular=zero), covariance=np.zeros(36)
             ),
         )
-        events.append((received(float(t_s)), 2, odom_topic, message))
+        events.append((received(float(t_s)), 2, layout.odom_topic, message))
     events.sort(key=lambda e: (e[0], e[1]))
     for ns, _, topic, message in events:
         yield ns, topic, message
@@ -378,126 +365,107 @@ def _remove_partial(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
-def _write_all(
-    writer: Any,
-    typestore: Any,
-    serialize: Any,
-    lines: Sequence[ScanLine],
-    odometry: Odometry,
-    options: dict[str, Any],
-    *,
-    ros1: bool,
-) -> None:
-    connections: dict[str, Any] = {}
-    for ns, topic, message in _messages(typestore, lines, odometry, ros1=ros1, **options):
-        if topic not in connections:
-            connections[topic] = writer.add_connection(
-                topic, message.__msgtype__, typestore=typestore
-            )
-        writer.write(connections[topic], ns, serialize(message, message.__msgtype__))
+@dataclass(frozen=True)
+class BagLayout:
+    """How a written bag names and times what it holds (ROS conventions by default)."""
+
+    T_body_sensor: NDArray[np.float64] | None = None
+    """(4, 4) sensor -> mover body; written to /tf_static as base -> laser (none: no TF)."""
+    scan_topic: str = "/scan"
+    odom_topic: str = "/odom"
+    laser_frame_id: str = "laser"
+    base_frame_id: str = "base_link"
+    odom_frame_id: str = "odom"
+    min_range_m: float = 0.05
+    max_range_m: float = 10.0
+    receive_delay_s: float = 0.0
+    """The bag's receive times lag the header stamps by this much (as a wireless link
+    would), to check that readers use the stamps."""
 
 
 def write_rosbag_ros2(
     path: str | Path,
     lines: Sequence[ScanLine],
     odometry: Odometry,
+    layout: BagLayout = BagLayout(),
     *,
-    T_body_sensor: NDArray[np.float64] | None = None,
     storage: Literal["sqlite3", "mcap"] = "sqlite3",
-    scan_topic: str = "/scan",
-    odom_topic: str = "/odom",
-    laser_frame_id: str = "laser",
-    base_frame_id: str = "base_link",
-    odom_frame_id: str = "odom",
-    min_range_m: float = 0.05,
-    max_range_m: float = 10.0,
-    receive_delay_s: float = 0.0,
 ) -> Path:
     """Write lines and odometry as a ROS2 bag folder (LaserScan, Odometry, /tf_static).
 
-    T_body_sensor: (4, 4) sensor -> mover body; written to /tf_static as base -> laser.
-    receive_delay_s: the bag's receive times lag the header stamps by this much (as a
-        wireless link would), to check readers use the stamps.
     Returns the bag folder. Refuses to overwrite an existing path.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    _check_write_inputs(lines, odometry, receive_delay_s)
     if storage not in ("sqlite3", "mcap"):
         raise ValueError(f"storage must be 'sqlite3' or 'mcap', got {storage!r}")
-    path = Path(path)
-    if path.exists():
-        raise FileExistsError(f"{path} exists; a bag is never overwritten")
     typestore = get_typestore(Stores.ROS2_HUMBLE)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    options = dict(
-        T_body_sensor=T_body_sensor,
-        scan_topic=scan_topic,
-        odom_topic=odom_topic,
-        laser_frame_id=laser_frame_id,
-        base_frame_id=base_frame_id,
-        odom_frame_id=odom_frame_id,
-        min_range_m=min_range_m,
-        max_range_m=max_range_m,
-        receive_delay_s=receive_delay_s,
+    path = Path(path)
+    _write_bag(
+        path,
+        lambda: Writer(path, version=9, storage_plugin=plugin),
+        typestore,
+        typestore.serialize_cdr,
+        lines,
+        odometry,
+        layout,
+        ros1=False,
     )
-    try:
-        with Writer(path, version=9, storage_plugin=plugin) as writer:
-            _write_all(
-                writer, typestore, typestore.serialize_cdr, lines, odometry, options, ros1=False
-            )
-    except BaseException:
-        _remove_partial(path)
-        raise
     return path
 
 
 def write_rosbag_ros1(
-    path: str | Path,
-    lines: Sequence[ScanLine],
-    odometry: Odometry,
-    *,
-    T_body_sensor: NDArray[np.float64] | None = None,
-    scan_topic: str = "/scan",
-    odom_topic: str = "/odom",
-    laser_frame_id: str = "laser",
-    base_frame_id: str = "base_link",
-    odom_frame_id: str = "odom",
-    min_range_m: float = 0.05,
-    max_range_m: float = 10.0,
-    receive_delay_s: float = 0.0,
+    path: str | Path, lines: Sequence[ScanLine], odometry: Odometry, layout: BagLayout = BagLayout()
 ) -> Path:
-    """Write lines and odometry as a ROS1 ``.bag`` file; arguments as :func:`write_rosbag_ros2`."""
+    """Write lines and odometry as a ROS1 ``.bag`` file (LaserScan, Odometry, /tf_static)."""
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-    _check_write_inputs(lines, odometry, receive_delay_s)
     path = Path(path)
     if path.suffix != ".bag":
         raise ValueError(f"a ROS1 bag's name must end in .bag, got {path.name!r}")
-    if path.exists():
-        raise FileExistsError(f"{path} exists; a bag is never overwritten")
     typestore = get_typestore(Stores.ROS1_NOETIC)
     # Noetic's store lacks tf2_msgs; its definition is one line (as in ROS1's tf2_msgs package).
     typestore.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", TF_TYPE))
-    options = dict(
-        T_body_sensor=T_body_sensor,
-        scan_topic=scan_topic,
-        odom_topic=odom_topic,
-        laser_frame_id=laser_frame_id,
-        base_frame_id=base_frame_id,
-        odom_frame_id=odom_frame_id,
-        min_range_m=min_range_m,
-        max_range_m=max_range_m,
-        receive_delay_s=receive_delay_s,
+    _write_bag(
+        path,
+        lambda: Writer(path),
+        typestore,
+        typestore.serialize_ros1,
+        lines,
+        odometry,
+        layout,
+        ros1=True,
     )
+    return path
+
+
+def _write_bag(
+    path: Path,
+    open_writer: Callable[[], Any],
+    typestore: Any,
+    serialize: Callable[[Any, str], bytes | memoryview],
+    lines: Sequence[ScanLine],
+    odometry: Odometry,
+    layout: BagLayout,
+    *,
+    ros1: bool,
+) -> None:
+    """Every message through ``open_writer()``'s writer; a failed write leaves nothing."""
+    _check_write_inputs(lines, odometry, layout.receive_delay_s)
+    if path.exists():
+        raise FileExistsError(f"{path} exists; a bag is never overwritten")
     try:
-        with Writer(path) as writer:
-            _write_all(
-                writer, typestore, typestore.serialize_ros1, lines, odometry, options, ros1=True
-            )
+        with open_writer() as writer:
+            connections: dict[str, Any] = {}
+            for ns, topic, message in _messages(typestore, lines, odometry, layout, ros1=ros1):
+                if topic not in connections:
+                    connections[topic] = writer.add_connection(
+                        topic, message.__msgtype__, typestore=typestore
+                    )
+                writer.write(connections[topic], ns, serialize(message, message.__msgtype__))
     except BaseException:
         _remove_partial(path)
         raise
-    return path

@@ -14,7 +14,7 @@ from backend.api.deps import (
     SessionDep,
     Skip,
 )
-from backend.api.edge import BoundedRoute
+from backend.api.edge import BoundedRoute, multipart_file_body
 from backend.core.db import get_or_404, page
 from backend.models import Anomaly, Comparison, Scan, Segment
 from backend.schemas import (
@@ -39,30 +39,13 @@ from backend.services.uploads import ingest_upload, receive_upload
 
 router = APIRouter(prefix="/segments", tags=["segments"], route_class=BoundedRoute)
 
-UPLOAD_BODY = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": ["file"],
-                    "properties": {
-                        "file": {"type": "string", "format": "binary"},
-                        "kind": {"type": "string", "enum": ["reference", "comparison", "auto"]},
-                        "mover_id": {
-                            "type": "integer",
-                            "description": "The mover that scanned it: its sensor geometry",
-                        },
-                        "mover_run_id": {"type": "string"},
-                        "captured_at": {"type": "string", "format": "date-time"},
-                        "sensor": {"type": "string", "description": "JSON object"},
-                    },
-                }
-            }
-        },
-    }
-}
+UPLOAD_BODY = multipart_file_body(
+    kind={"type": "string", "enum": ["reference", "comparison", "auto"]},
+    mover_id={"type": "integer", "description": "The mover that scanned it: its sensor geometry"},
+    mover_run_id={"type": "string"},
+    captured_at={"type": "string", "format": "date-time"},
+    sensor={"type": "string", "description": "JSON object"},
+)
 
 
 @router.get("/{segment_id}", response_model=SegmentPublic)

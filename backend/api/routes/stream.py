@@ -34,7 +34,7 @@ from backend.api.deps import (
     SessionDep,
     authenticate_client,
 )
-from backend.api.edge import BoundedRoute
+from backend.api.edge import BoundedRoute, multipart_file_body
 from backend.core.context import ServiceContext
 from backend.core.db import get_or_404
 from backend.core.errors import ServiceError
@@ -266,20 +266,7 @@ async def _refuse(websocket: WebSocket, err: StreamRefusedError) -> None:
 # --- a whole bag over REST -------------------------------------------------------------
 
 
-BAG_BODY = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": ["file"],
-                    "properties": {"file": {"type": "string", "format": "binary"}},
-                }
-            }
-        },
-    }
-}
+BAG_BODY = multipart_file_body()
 
 
 @router.post("/tubes/{tube_id}/runs", status_code=202, openapi_extra=BAG_BODY)
