@@ -8,6 +8,7 @@ parameters with the result so it can be reproduced.
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any, TypedDict
 
@@ -59,6 +60,35 @@ class PipelineParams(BaseModel):
     def with_threshold(self, threshold_m: float) -> PipelineParams:
         det = self.detection.model_copy(update={"threshold_m": threshold_m})
         return self.model_copy(update={"threshold_m": threshold_m, "detection": det})
+
+    @classmethod
+    def from_stored(cls, data: Mapping[str, Any]) -> tuple[PipelineParams, tuple[str, ...]]:
+        """Parameters stored by this or an earlier version, and the fields it dropped.
+
+        A comparison queued before an upgrade holds the parameters of the version that queued
+        it; a field removed since (dotted path, e.g. ``"objects.min_extent_m"``) is dropped and
+        named instead of failing the job. Every field this version knows is validated as
+        strictly as ever (a wrong type or value still fails)."""
+        kept, dropped = _known_fields(cls, data, "")
+        return cls.model_validate(kept), tuple(dropped)
+
+
+def _known_fields(
+    model: type[BaseModel], data: Mapping[str, Any], prefix: str
+) -> tuple[dict[str, Any], list[str]]:
+    kept: dict[str, Any] = {}
+    dropped: list[str] = []
+    for name, value in data.items():
+        field = model.model_fields.get(name)
+        if field is None:
+            dropped.append(prefix + name)
+            continue
+        sub = field.annotation
+        if isinstance(sub, type) and issubclass(sub, BaseModel) and isinstance(value, Mapping):
+            value, below = _known_fields(sub, value, f"{prefix}{name}.")
+            dropped += below
+        kept[name] = value
+    return kept, dropped
 
 
 class GeometryJSON(TypedDict):
