@@ -24,15 +24,24 @@ from backend.cli import create_admin_token
 from backend.core.settings import Settings
 
 
-def _wait_healthy(base: str, process: subprocess.Popen[bytes], log: Path, timeout_s: float) -> None:
+def _wait_healthy(
+    base: str, process: subprocess.Popen[bytes], log: Path, timeout_s: float, settings: Settings
+) -> str:
+    """Wait until the API is healthy, make the demo's admin token (the database is migrated
+    by then), then wait for a worker (the count is an admin's detail); the token."""
     deadline = time.monotonic() + timeout_s
+    admin: str | None = None
     while True:
         if process.poll() is not None:
             raise RuntimeError(f"the server exited ({process.returncode}); see {log}")
         try:
-            health = httpx.get(f"{base}/api/v1/health", timeout=2.0).json()
-            if health.get("status") == "ok" and health.get("workers", 0) >= 1:
-                return
+            headers = {"Authorization": f"Bearer {admin}"} if admin else {}
+            health = httpx.get(f"{base}/api/v1/health", headers=headers, timeout=2.0).json()
+            if health.get("status") == "ok" and admin is None:
+                admin = create_admin_token(settings, "admin", "demo admin")
+                continue
+            if admin is not None and health.get("workers", 0) >= 1:
+                return admin
         except (httpx.HTTPError, ValueError):
             pass
         if time.monotonic() > deadline:
@@ -116,8 +125,7 @@ def run_demo(
         )
     base = f"http://{host}:{port}"
     try:
-        _wait_healthy(base, process, log, timeout_s=180.0)
-        admin = create_admin_token(Settings(data_dir=data_dir), "admin", "demo admin")
+        admin = _wait_healthy(base, process, log, 180.0, Settings(data_dir=data_dir))
         result = _exercise(base, admin, Path(reference), Path(comparison), timeout_s, say)
     except BaseException:
         process.terminate()

@@ -609,8 +609,17 @@ class DeviationProfilePublic(BaseModel):
 # --- health -----------------------------------------------------------------------------
 
 
-class HealthPublic(BaseModel):
+class HealthStatusPublic(BaseModel):
+    """What anyone learns from GET /health: ok or degraded, nothing about the deployment."""
+
+    model_config = ConfigDict(extra="forbid")  # so an admin's answer is never read as this one
+
     status: Literal["ok", "degraded"]
+
+
+class HealthPublic(HealthStatusPublic):
+    """The checks behind the status (an admin's GET /health, readiness' ``details``)."""
+
     mode: Literal["embedded", "distributed"]
     database: str
     migrations: str

@@ -7,8 +7,10 @@ from fastapi.testclient import TestClient
 from tests.backend.stack import Stack, auth, make_segment
 
 
-def test_health_reports_database_migrations_and_mode(client: TestClient, stack: Stack) -> None:
-    r = client.get("/api/v1/health")
+def test_health_reports_database_migrations_and_mode_to_an_admin(
+    client: TestClient, stack: Stack, tokens: dict[str, str]
+) -> None:
+    r = client.get("/api/v1/health", headers=auth(tokens["admin"]))
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["status"] == "ok"

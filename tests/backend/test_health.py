@@ -33,8 +33,17 @@ def test_readiness_tells_anyone_ready_and_only_an_admin_why(
     assert details["workers"] == 0 and details["version"]
     if stack.mode == "postgres":
         assert details["broker"] == "ok (redis)"
-    # The older route answers as before, details and all.
-    assert client.get("/api/v1/health").json()["mode"] == details["mode"]
+    # The older route: the same checks, flat beside the status as before, for an admin only.
+    r = client.get("/api/v1/health", headers=auth(tokens["admin"]))
+    assert r.status_code == 200 and r.json() == details, r.text
+
+
+def test_the_older_health_route_tells_anyone_else_the_status_only(
+    client: TestClient, tokens: dict[str, str]
+) -> None:
+    for headers in ({}, auth(tokens["operator"]), auth(tokens["mover"]), auth("tw_" + "A" * 43)):
+        r = client.get("/api/v1/health", headers=headers)
+        assert r.status_code == 200 and r.json() == {"status": "ok"}, (headers, r.text)
 
 
 @pytest.fixture(scope="module")
@@ -53,4 +62,6 @@ def test_readiness_is_503_while_the_broker_is_unreachable_and_liveness_still_200
 ) -> None:
     r = unreachable_broker.get("/api/v1/health/ready")
     assert r.status_code == 503 and r.json() == {"status": "not ready"}, r.text
+    r = unreachable_broker.get("/api/v1/health")
+    assert r.status_code == 503 and r.json() == {"status": "degraded"}, r.text
     assert unreachable_broker.get("/api/v1/health/live").status_code == 200

@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from backend.api.app import create_app
 from backend.core.db import UnmigratedDatabaseError, downgrade, migrate
 from backend.models import Base
-from tests.backend.stack import MODES, ROOT, make_stack
+from tests.backend.stack import MODES, ROOT, auth, make_stack
 
 TABLES = {
     "api_tokens", "tubes", "segments", "scans", "comparisons", "anomalies", "artefacts",
@@ -62,7 +62,8 @@ def test_the_api_refuses_an_unmigrated_database_and_says_what_to_run(
         assert "TUBEWATCH_AUTO_MIGRATE" in str(err.value)
         settings = stack.settings.model_copy(update={"auto_migrate": True})
         with TestClient(create_app(settings)) as client:
-            assert client.get("/api/v1/health").json()["migrations"] == "at head"
+            admin = auth(stack.token("admin"))
+            assert client.get("/api/v1/health", headers=admin).json()["migrations"] == "at head"
 
 
 def test_migrate_command_on_an_embedded_data_dir(tmp_path: Path) -> None:

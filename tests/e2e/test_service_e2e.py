@@ -75,11 +75,12 @@ class Served:
             self.process = subprocess.Popen(
                 cmd, env=stack.env, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT
             )
+        admin = auth(stack.token("admin", "e2e health"))  # the worker count is an admin's
         deadline = time.monotonic() + 120
         while True:
             assert self.process.poll() is None, self.log_tail()
             try:
-                health = httpx.get(f"{self.base}/api/v1/health", timeout=2).json()
+                health = httpx.get(f"{self.base}/api/v1/health", headers=admin, timeout=2).json()
                 if health["status"] == "ok" and health["workers"] >= 1:
                     return
             except (httpx.HTTPError, ValueError, KeyError):

@@ -148,7 +148,10 @@ def serving(installed: Installed) -> Iterator[Serving]:
         while True:
             assert process.poll() is None, served.tail()
             try:
-                health = httpx.get(f"{served.base}/api/v1/health", timeout=2).json()
+                # The worker count is an admin's detail.
+                health = httpx.get(
+                    f"{served.base}/api/v1/health", headers=auth(token), timeout=2
+                ).json()
                 if health["status"] == "ok" and health["workers"] >= 1:
                     break
             except (httpx.HTTPError, ValueError, KeyError):

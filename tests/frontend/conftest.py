@@ -86,12 +86,13 @@ def _start(cmd: list[str], env: dict[str, str], log: Path) -> Process:
     return Process(process, log)
 
 
-def _wait_healthy(base: str, server: Process, timeout_s: float = 120.0) -> None:
+def _wait_healthy(base: str, server: Process, admin: str, timeout_s: float = 120.0) -> None:
     deadline = time.monotonic() + timeout_s
     while True:
         assert server.process.poll() is None, server.tail()
         try:
-            health = httpx.get(f"{base}/api/v1/health", timeout=2).json()
+            # The worker count is an admin's detail.
+            health = httpx.get(f"{base}/api/v1/health", headers=auth(admin), timeout=2).json()
             if health["status"] == "ok" and health["workers"] >= 1:
                 return
         except (httpx.HTTPError, ValueError, KeyError):
@@ -142,7 +143,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
                 tmp / "serve.log",
             )
             processes.append(server)
-            _wait_healthy(base, server)
+            _wait_healthy(base, server, tokens["admin"])
             internal = _wait_viewer(server)
             reference, comparison = _demo_pair(tmp / "pair")
             with httpx.Client(base_url=base, timeout=300.0) as http:

@@ -341,7 +341,7 @@ def test_a_queued_job_without_a_message_is_sent_when_a_worker_starts(
     try:
         job = wait_for_comparison(client, tokens["operator"], cid, timeout_s=60, worker=second)
         assert job["status"] == "done" and job["anomaly_count"] == 1
-        health = client.get("/api/v1/health").json()
+        health = client.get("/api/v1/health", headers=auth(tokens["admin"])).json()
         assert health["workers"] == 2
     finally:
         second.stop()
