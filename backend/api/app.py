@@ -26,14 +26,14 @@ from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import tubewatch
-from backend.api.access import RequestLog
+from backend.api.access import RequestAccess
 from backend.api.edge import SecurityHeaders
 from backend.api.problems import install_problem_handlers
 from backend.api.routes import api_router
 from backend.core.context import ServiceContext
 from backend.core.db import ensure_migrated
 from backend.core.settings import Settings, get_settings
-from backend.services.metrics import ApiMetrics, RequestMetrics
+from backend.services.metrics import ApiMetrics
 from backend.services.stream import RunRegistry
 from backend.services.uploads import sweep_temp_files
 
@@ -58,8 +58,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise
         sweep_temp_files(ctx.storage, settings.tmp_max_age_s)
         app.state.ctx = ctx
-        app.state.runs = RunRegistry()
-        metrics.watch_comparisons(ctx)
+        app.state.runs = RunRegistry(metrics.stream)
+        metrics.watch_database(ctx)
         yield
         app.state.runs.close()
         ctx.close()
@@ -78,8 +78,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     metrics = ApiMetrics()
     install_problem_handlers(app)
     app.add_middleware(SecurityHeaders)
-    app.add_middleware(RequestMetrics, metrics=metrics)
-    app.add_middleware(RequestLog)  # outermost: the request id is there for all the others
+    # Outermost: the request id is there for all the others, and the timing covers them.
+    app.add_middleware(RequestAccess, metrics=metrics)
     app.include_router(api_router)
     static = StaticFiles(directory=STATIC_DIR, html=True, check_dir=False)
     app.mount("/dashboard", _WithHeaders(static, PAGE_HEADERS), name="dashboard")
@@ -87,8 +87,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.get("/metrics", tags=["health"], response_class=Response)
     def prometheus_metrics() -> Response:
-        """Prometheus text format: requests and latencies by route, comparisons by status and
-        their durations by stage. No token (scrape it from the plant network)."""
+        """Prometheus text format: requests and latencies by route, this process's mover
+        streams, comparisons by status and their durations by stage, webhook deliveries. No
+        token (scrape it from the plant network)."""
         from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
         return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -43,6 +43,7 @@ from backend.core.errors import ServiceError
 from backend.core.storage import sha256_of
 from backend.models import ApiToken, Comparison, Scan, Segment, Tube
 from backend.services.comparisons import enqueue
+from backend.services.metrics import StreamMetrics
 from backend.services.scanfiles import describe_cloud
 from backend.services.scans import ScanFile, ScanMeta, add_scan
 from tubewatch.scan.geometry import ScannerGeometry
@@ -166,6 +167,7 @@ class RunIngest:
     _lock: threading.Lock = field(default_factory=threading.Lock)
     broken: bool = False
     """A segment could not be stored: the next connection rebuilds the run from the journal."""
+    metrics: StreamMetrics = field(default_factory=StreamMetrics)
 
     def __post_init__(self) -> None:
         from tubewatch.scan.assemble import StreamAssembler
@@ -324,6 +326,8 @@ class RunIngest:
                 entry.update(
                     stored=False, reason=cut.reason, note=f"partial, not stored: {cut.reason}"
                 )
+                if key not in done:  # a replay of the journal cuts it again
+                    self.metrics.segments.labels("partial").inc()
                 done.setdefault(key, entry)
                 return
             if done.get(key, {}).get("stored"):
@@ -331,10 +335,16 @@ class RunIngest:
 
         def work() -> None:
             try:
-                entry.update(store_segment(self.ctx, self.header, cut, self.token_id))
+                stored = store_segment(self.ctx, self.header, cut, self.token_id)
+                entry.update(stored)
+                if "stored_at" in stored:  # a new scan, not one a replay found stored before
+                    self.metrics.segments.labels("stored").inc()
+                elif not stored["stored"]:
+                    self.metrics.segments.labels("failed").inc()
             except Exception:
                 log.exception("could not store segment %s of run %s", key, self.header.run_id)
                 entry.update(stored=False, note="storing failed; retried on the next connection")
+                self.metrics.segments.labels("failed").inc()
                 self.broken = True
             with self._lock:
                 done[key] = entry
@@ -365,6 +375,7 @@ class RunIngest:
                 os.fsync(f.fileno())
             self.journal_bytes = before
             raise ProtocolError(ErrorCode.BAD_VALUE, str(err)) from err
+        self.metrics.journalled(raw, frames)
         self._finish_if_ended()
         self.save_state()
 
@@ -466,14 +477,17 @@ def store_segment(
 
 class RunRegistry:
     """The runs one API holds in memory, which of them are connected now, the file locks of
-    the connected ones, and the thread that stores their cut segments (``app.state.runs``)."""
+    the connected ones, the thread that stores their cut segments, and the metrics their
+    streams count on (the app's registry: ``app.state.runs``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, metrics: StreamMetrics | None = None) -> None:
         self._runs: dict[tuple[Path, str], RunIngest] = {}  # by data directory and run id
         self._guard = threading.Lock()
         self.connected: set[str] = set()
         """Run ids with a live connection or bag replay (the dashboard's "connected")."""
         self.storer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="segment-store")
+        self.metrics = metrics if metrics is not None else StreamMetrics()
+        self.metrics.active_runs.set_function(lambda: len(self.connected))
 
     def close(self) -> None:
         """Finish the stores under way (at the API's shutdown)."""
@@ -534,7 +548,9 @@ class RunRegistry:
                 "token_id": token_id,
                 "segments": {},
             }
-        run = RunIngest(ctx, header, tube_id, token_id, segments, state, self.storer)
+        run = RunIngest(
+            ctx, header, tube_id, token_id, segments, state, self.storer, metrics=self.metrics
+        )
         run.replay_journal()  # frames stored before a restart (or by another process)
         run.save_state()
         with self._guard:
@@ -646,10 +662,12 @@ def replay_bag(
                     raw, frames = [], []
             runs.forget(ctx, header.run_id)
     except (StreamRefusedError, ProtocolError) as err:
+        runs.metrics.refused(err.code)
         record_error(run, StreamRefusedError(err.code, err.message))
     except Exception as err:
         log.exception("replay of bag run %s failed", header.run_id)
         runs.forget(ctx, header.run_id)
+        runs.metrics.refused(ErrorCode.SERVER_ERROR)
         record_error(run, StreamRefusedError(ErrorCode.SERVER_ERROR, str(err)))
     finally:
         runs.connected.discard(header.run_id)

@@ -84,3 +84,49 @@ def _update(stack: Stack, comparison_id: int, **values: object) -> None:
     with engine.begin() as conn:
         conn.execute(sa.update(Comparison).where(Comparison.id == comparison_id).values(**values))
     engine.dispose()
+
+
+def test_deliveries_are_read_from_the_outbox(client: TestClient, stack: Stack) -> None:
+    # No worker runs in tests/backend: the rows are what a worker would have left.
+    from backend.alarms.models import WebhookAttempt, WebhookEndpoint, WebhookMessage
+
+    hour_ago = utcnow() - timedelta(hours=1)
+    engine = stack.engine()
+    with engine.begin() as conn:
+        endpoint = conn.execute(
+            sa.insert(WebhookEndpoint)
+            .values(url="https://control.example/hook", secret="s" * 32, events=["alarm.raised"])
+            .returning(WebhookEndpoint.id)
+        ).scalar_one()
+        rows = {"pending": (None, 0), "delivered": (hour_ago + timedelta(seconds=12), 2)}
+        for status, (delivered_at, attempts) in rows.items():
+            message = conn.execute(
+                sa.insert(WebhookMessage)
+                .values(
+                    msg_id=f"msg_{status}_{endpoint}", endpoint_id=endpoint,
+                    event_type="alarm.raised", occurred_at=hour_ago, data={}, status=status,
+                    attempts=attempts, next_attempt_at=hour_ago, delivered_at=delivered_at,
+                )
+                .returning(WebhookMessage.id)
+            ).scalar_one()  # fmt: skip
+            for number, outcome in enumerate(("retry", "delivered")[:attempts], 1):
+                conn.execute(
+                    sa.insert(WebhookAttempt).values(
+                        message_id=message, endpoint_id=endpoint, number=number,
+                        outcome=outcome, attempted_at=hour_ago, duration_s=0.1,
+                    )
+                )  # fmt: skip
+    engine.dispose()
+    text = client.get("/metrics").text
+    ep = str(endpoint)
+    for status in ("pending", "delivered"):
+        assert _value(text, "tubewatch_webhook_messages", endpoint=ep, status=status) == 1
+    for outcome in ("retry", "delivered"):
+        assert _value(text, "tubewatch_webhook_attempts_total", endpoint=ep, outcome=outcome) == 1
+    assert _value(text, "tubewatch_webhook_oldest_pending_seconds") >= 3600
+    # Delivered 12 s after its event: outside the 5 s bucket, inside the 15 s one.
+    name = "tubewatch_webhook_delivery_latency_seconds"
+    buckets = {le: _value(text, name + "_bucket", event_type="alarm.raised", le=le) for le in
+               ("5.0", "15.0", "+Inf")}  # fmt: skip
+    assert buckets["15.0"] - buckets["5.0"] >= 1 and buckets["+Inf"] >= buckets["15.0"]
+    assert _value(text, name + "_sum", event_type="alarm.raised") >= 12

@@ -61,6 +61,7 @@ def test_every_line_of_a_request_names_its_id_and_one_access_line_its_route(
     with TestClient(app) as c:
         r = c.get("/probe/7", headers={"X-Request-ID": "probe-req-1"})
         missing = c.get("/api/v1/tubes/987654", headers=auth(tokens["operator"]))
+        scraped = c.get("/metrics").text
     assert r.status_code == 200 and missing.status_code == 404
     lines = [json.loads(line) for line in captured["json"].getvalue().splitlines()]
     mine = [line for line in lines if line["request_id"] == "probe-req-1"]
@@ -71,6 +72,14 @@ def test_every_line_of_a_request_names_its_id_and_one_access_line_its_route(
     assert access["path"] == "/probe/7" and access["status"] == 200
     assert 0 < access["duration_ms"] < 10_000
     assert access["message"].startswith("GET /probe/{n} 200 ") and access["ts"].endswith("+00:00")
+    # The log line and the metrics come from one measurement: the app's only /probe request
+    # took, in its latency histogram, the access line's duration (rounded there to 0.01 ms).
+    labels = 'method="GET",route="/probe/{n}"'
+    assert f'tubewatch_http_requests_total{{{labels},status="200"}} 1.0' in scraped
+    assert f"tubewatch_http_request_duration_seconds_count{{{labels}}} 1.0" in scraped
+    latency_sum = rf"^tubewatch_http_request_duration_seconds_sum{{{labels}}} (\S+)$"
+    (sum_s,) = re.findall(latency_sum, scraped, re.M)
+    assert abs(float(sum_s) * 1000.0 - access["duration_ms"]) <= 0.0051, (sum_s, access)
     rid = missing.headers["x-request-id"]
     (line,) = [x for x in lines if x["request_id"] == rid and x["logger"] == "tubewatch.access"]
     assert line["route"] == "/api/v1/tubes/{tube_id}" and line["status"] == 404

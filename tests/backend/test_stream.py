@@ -19,6 +19,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 
 from apps.mover import StreamError, stream_simulated
 from backend.models import Scan
@@ -36,6 +37,7 @@ from tubewatch.scan.assemble import MountParams
 from tubewatch.scan.protocol import (
     HEADER,
     MAGIC,
+    AckFrame,
     ErrorCode,
     ErrorFrame,
     ResumeFrame,
@@ -43,7 +45,9 @@ from tubewatch.scan.protocol import (
     decode_frame,
     encode_odometry,
     encode_run_header,
+    encode_scan_line,
 )
+from tubewatch.scan.types import ScanLine
 from tubewatch.simulate import Change, MoverParams, SceneParams, SensorParams
 
 pytestmark = pytest.mark.slow
@@ -147,6 +151,7 @@ def test_stream_cut_mid_run_resumes_losing_nothing_and_finds_the_moved_pillar(
     with httpx.Client(base_url=server.base, timeout=60) as http:
         tube_a, seg_a = _tube(http, admin)
         tube_b, seg_b = _tube(http, admin)
+        before = _scrape(http)
 
         async def runs() -> tuple[Any, Any, Any, Any, int]:
             common = dict(scene=SCENE, mover=MOVER, ack_timeout_s=10.0, backoff_initial_s=0.1)
@@ -192,6 +197,9 @@ def test_stream_cut_mid_run_resumes_losing_nothing_and_finds_the_moved_pillar(
             a, b = cut_scans[seg_a[name]], whole_scans[seg_b[name]]
             assert a["sha256"] == b["sha256"] and a["point_count"] == b["point_count"] > 50_000
         assert stack.count(Scan) == 6
+        # The API process counted the six new scans, and none for the run streamed again.
+        stored = ("tubewatch_stream_segments_total", (("outcome", "stored"),))
+        assert _scrape(http).get(stored, 0) - before.get(stored, 0) == 6
 
         status = http.get(f"/api/v1/runs/{cut.run_id}", headers=auth(operator)).json()
         assert status["ended"] and status["segments_done"] == 2, status
@@ -299,6 +307,75 @@ def test_bad_frames_get_an_error_naming_the_problem_and_keep_what_was_stored(
     # A tube that does not exist.
     err, _, _ = error_of(tokens["mover"], [encode_run_header(_header(999_999, "bad-x1"))])
     assert err.code == ErrorCode.BAD_HEADER and "999999" in err.message
+
+
+def _scrape(http: httpx.Client) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+    r = http.get("/metrics")
+    assert r.status_code == 200, r.text
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(r.text)
+        for s in family.samples
+    }
+
+
+def test_metrics_count_what_a_stream_brought_its_resume_and_a_refusal(
+    served: tuple[Stack, Served, dict[str, str]],
+) -> None:
+    _, server, tokens = served
+    url = server.base.replace("http", "ws") + "/api/v1/stream/mover"
+    beams = 300
+    line = ScanLine(
+        timestamp_s=0.02, angle_min_rad=-1.5, angle_increment_rad=0.01,
+        ranges_m=np.full(beams, 2.0, np.float32),
+    )  # fmt: skip
+    data = [
+        encode_odometry(1, 0.0, 0.0),
+        encode_scan_line(2, line),
+        encode_odometry(3, 0.05, 0.05),
+    ]
+    with httpx.Client(base_url=server.base, timeout=60) as http:
+        tube_id, _ = _tube(http, tokens["admin"])
+        header = encode_run_header(_header(tube_id, "metrics-" + uuid.uuid4().hex[:8]))
+        before = _scrape(http)
+
+        async def stream() -> tuple[float, list[Any]]:
+            from websockets.asyncio.client import connect
+
+            bearer = {"Authorization": f"Bearer {tokens['mover']}"}
+            async with connect(url, additional_headers=bearer) as ws:
+                await ws.send(header)
+                assert isinstance(decode_frame(await ws.recv()), ResumeFrame)
+                for frame in data:
+                    await ws.send(frame)
+                acked = decode_frame(await asyncio.wait_for(ws.recv(), 30))  # after 0.5 s
+                active = (await asyncio.to_thread(_scrape, http))[
+                    ("tubewatch_stream_active_runs", ())
+                ]
+                assert isinstance(acked, AckFrame) and acked.last_stored_sequence == 3
+            got, _ = await _exchange(url, tokens["mover"], [header])  # a resume
+            return active, got
+
+        active, got = asyncio.run(stream())
+        assert isinstance(got[0], ResumeFrame) and got[0].last_stored_sequence == 3, got
+        refused, _ = asyncio.run(_exchange(url, tokens["operator"], [header]))
+        assert isinstance(refused[0], ErrorFrame) and refused[0].code == ErrorCode.WRONG_ROLE
+        deadline = time.monotonic() + 10
+        while (after := _scrape(http))[("tubewatch_stream_active_runs", ())]:
+            assert time.monotonic() < deadline, after  # the server lets the run go
+            time.sleep(0.1)
+
+    def grown(name: str, **labels: str) -> float:
+        key = (name, tuple(sorted(labels.items())))
+        return after.get(key, 0.0) - before.get(key, 0.0)
+
+    assert active == 1  # this run, while its connection was open
+    assert grown("tubewatch_stream_frames_total", kind="odometry") == 2
+    assert grown("tubewatch_stream_frames_total", kind="scan_line") == 1
+    assert grown("tubewatch_stream_points_total") == beams
+    assert grown("tubewatch_stream_bytes_total") == sum(len(f) for f in data)
+    assert grown("tubewatch_stream_resumes_total") == 1
+    assert grown("tubewatch_stream_refusals_total", code="WRONG_ROLE") == 1
 
 
 def test_a_rosbag_uploaded_over_rest_replays_to_the_cloud_of_the_direct_stream(

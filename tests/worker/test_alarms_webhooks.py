@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
+from prometheus_client.parser import text_string_to_metric_families
 
 from backend.alarms.models import WebhookMessage
 from backend.alarms.rules import Thresholds, anomaly_level
@@ -333,6 +334,70 @@ def test_a_worker_killed_during_delivery_delivers_after_restart(
     done = _wait_delivery(hclient, admin, endpoint_id, "alarm.raised", "delivered")
     assert done["attempts"] == 2 and [a["number"] for a in done["log"]] == [2]
     assert len(_deliveries(hclient, admin, endpoint_id)) == 1  # one message, never a new id
+
+
+def test_metrics_count_the_deliveries_the_worker_made(
+    hstack: Stack, hclient: TestClient, htokens: dict, receiver: Receiver, workers: dict
+) -> None:
+    admin = htokens["admin"]
+    plans = {"m-ok": [200], "m-flaky": [500, 200], "m-down": [500]}  # m-down: given up
+    ids = {
+        name: str(_register(hclient, admin, receiver.plan(f"/{name}", *plan), ["alarm.raised"])[0])
+        for name, plan in plans.items()
+    }
+    seg = _reference_segment(hclient, htokens)
+    before = _scrape(hclient)
+    job = _scan(hclient, htokens, seg, CHANGED, workers["current"])
+    assert job["status"] == "done", job
+    _wait_delivery(hclient, admin, int(ids["m-down"]), "alarm.raised", "failed")
+    deadline = time.monotonic() + 45  # every endpoint of this module's tests settles
+    while hstack.count(WebhookMessage, WebhookMessage.status == "pending"):
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    after = _scrape(hclient)
+
+    def grown(name: str, **labels: str) -> float:
+        key = (name, tuple(sorted(labels.items())))
+        return after.get(key, 0.0) - before.get(key, 0.0)
+
+    messages, attempts = "tubewatch_webhook_messages", "tubewatch_webhook_attempts_total"
+    assert grown(messages, endpoint=ids["m-ok"], status="delivered") == 1
+    assert grown(messages, endpoint=ids["m-flaky"], status="delivered") == 1
+    assert grown(messages, endpoint=ids["m-down"], status="failed") == 1
+    assert grown(attempts, endpoint=ids["m-ok"], outcome="delivered") == 1
+    assert grown(attempts, endpoint=ids["m-flaky"], outcome="retry") == 1
+    assert grown(attempts, endpoint=ids["m-flaky"], outcome="delivered") == 1
+    assert (
+        grown(attempts, endpoint=ids["m-down"], outcome="retry")
+        == WEBHOOK_SETTINGS["webhook_max_attempts"]
+    )
+    assert grown(attempts, endpoint=ids["m-down"], outcome="delivered") == 0
+    # Latency, event to 2xx: one observation per delivered message of this alarm (the
+    # module's other endpoints hear it too), each within the test's time.
+    (alarm,) = hclient.get(
+        f"/api/v1/alarms?segment_id={seg['id']}", headers=auth(htokens["operator"])
+    ).json()["data"]
+    delivered = hstack.count(
+        WebhookMessage,
+        WebhookMessage.alarm_id == alarm["id"],
+        WebhookMessage.status == "delivered",
+    )
+    latency = "tubewatch_webhook_delivery_latency_seconds"
+    assert delivered >= 2
+    assert grown(latency + "_count", event_type="alarm.raised") == delivered
+    assert grown(latency + "_bucket", event_type="alarm.raised", le="+Inf") == delivered
+    assert 0 < grown(latency + "_sum", event_type="alarm.raised") < delivered * 120
+    assert after[("tubewatch_webhook_oldest_pending_seconds", ())] == 0
+
+
+def _scrape(client: TestClient) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+    r = client.get("/metrics")
+    assert r.status_code == 200, r.text
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(r.text)
+        for s in family.samples
+    }
 
 
 def test_the_outbox_row_is_in_the_alarm_transaction(hstack: Stack, tmp_path: Path) -> None:

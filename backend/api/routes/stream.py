@@ -197,6 +197,7 @@ async def mover_stream(websocket: WebSocket) -> None:
         )
         if not refusal.retryable:
             record_error(run, refusal)
+        runs.metrics.refused(refusal.code)
         await _refuse(websocket, refusal)
     except (WebSocketDisconnect, TimeoutError):
         pass  # the mover reconnects and resumes; what was journalled stays
@@ -204,6 +205,7 @@ async def mover_stream(websocket: WebSocket) -> None:
         log.exception("stream of run %s failed", run.header.run_id if run else "?")
         if run is not None:
             runs.forget(ctx, run.header.run_id)  # rebuilt from the journal next time
+        runs.metrics.refused(ErrorCode.SERVER_ERROR)
         await _refuse(
             websocket,
             StreamRefusedError(ErrorCode.SERVER_ERROR, "the server failed; resume", retryable=True),
@@ -212,6 +214,8 @@ async def mover_stream(websocket: WebSocket) -> None:
 
 async def _serve_run(websocket: WebSocket, run: RunIngest, runs: RunRegistry) -> None:
     validator = run.new_connection_validator()
+    if run.last_stored_sequence > 0:  # frames of this run were stored before (sequence 0: header)
+        runs.metrics.resumes.inc()
     await websocket.send_bytes(encode_resume(run.last_stored_sequence))
     if run.ended:
         return
