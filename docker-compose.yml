@@ -4,7 +4,7 @@
 #   POSTGRES_PASSWORD=... docker compose up --build --scale worker=2
 #   dashboard http://localhost:8000/ (TUBEWATCH_PUBLIC_URL), viewer http://localhost:8080
 #   (TUBEWATCH_VIEWER_URL: where the viewer links handed to browsers point), Prometheus
-#   http://localhost:9090 (scraping the API's /metrics, deploy/prometheus.yml)
+#   http://localhost:9090 (scraping the API's and the workers' /metrics, deploy/prometheus.yml)
 #   docker compose exec api python -m backend.cli token create --role admin
 #
 # There is no default password: compose refuses to start without POSTGRES_PASSWORD, and the
@@ -112,6 +112,12 @@ services:
   worker:
     <<: *app
     command: ["python", "-m", "worker", "--concurrency", "1", "--hostname", "worker@%h"]
+    environment:
+      <<: *service-env
+      # Its tasks' counts and durations for Prometheus (deploy/prometheus.yml), inside the
+      # compose network only (no published port).
+      TUBEWATCH_WORKER_METRICS_PORT: "9808"
+      TUBEWATCH_WORKER_METRICS_HOST: 0.0.0.0
     depends_on:
       prestart:
         condition: service_completed_successfully

@@ -13,6 +13,7 @@ from celery import signals
 from backend.core.broker import make_celery, send_comparison
 from backend.core.logs import configure_logging
 from backend.core.settings import get_settings
+from worker import metrics
 from worker.context import current_context
 
 if TYPE_CHECKING:  # imported when the worker is ready, as below
@@ -21,6 +22,10 @@ if TYPE_CHECKING:  # imported when the worker is ready, as below
 log = logging.getLogger(__name__)
 
 settings = get_settings()
+# Before anything imports prometheus_client: its multiprocess mode is chosen on import.
+_serve_metrics = metrics.prepare(settings)
+if _serve_metrics:
+    metrics.WorkerMetrics().connect()
 app = make_celery(settings, main="tubewatch-worker")
 app.conf.include = ["worker.tasks"]
 
@@ -44,6 +49,8 @@ def _on_ready(sender: Any = None, **_: Any) -> None:
     supervisor = Supervisor(ctx, hostname, lambda cid: send_comparison(app, settings, cid))
     supervisor.start()
     _supervisor["current"] = supervisor
+    if _serve_metrics:
+        metrics.serve(settings)
     log.info("worker %s ready on queue %s", hostname, settings.queue_name)
 
 

@@ -109,6 +109,11 @@ class Settings(BaseSettings):
     """``json``: one JSON object per log line (for a log collector); ``text``: for people.
     Either way every line names its request id and comparison job (backend.core.logs)."""
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    worker_metrics_port: int | None = Field(default=None, ge=1, le=65535)
+    """Where a worker process serves its Prometheus metrics (tasks by name and outcome, their
+    durations); unset (the default, embedded or not): it serves none."""
+    worker_metrics_host: str = "127.0.0.1"
+    """The address the worker's metrics port listens on (docker-compose: 0.0.0.0)."""
 
     viewer_port: int = Field(default=8080, ge=1, le=65535)
     """The port ``tubewatch serve`` starts the viewer on, and viewer links' port when

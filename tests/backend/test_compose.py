@@ -119,10 +119,20 @@ def test_compose_prometheus_scrapes_the_api_and_the_api_checks_readiness() -> No
     source = ROOT / mount.split(":")[0]
     assert source.is_file() and mount.endswith(":ro")
     config = yaml.safe_load(source.read_text())
-    (job,) = config["scrape_configs"]
+    jobs = {job["job_name"]: job for job in config["scrape_configs"]}
+    job = jobs["tubewatch-api"]
     assert job.get("metrics_path", "/metrics") == "/metrics" and "/metrics" in served
     api_port = services["api"]["command"][services["api"]["command"].index("--port") + 1]
     assert job["static_configs"][0]["targets"] == [f"api:{api_port}"]
+    # And every worker replica at the metrics port its settings give it, on all addresses of
+    # its container (the API's environment otherwise, as the anchor gives it).
+    worker_env = services["worker"]["environment"]
+    assert worker_env["DATABASE_URL"] == services["api"]["environment"]["DATABASE_URL"]
+    assert worker_env["TUBEWATCH_WORKER_METRICS_HOST"] == "0.0.0.0"
+    (workers,) = jobs["tubewatch-worker"]["dns_sd_configs"]
+    assert workers["names"] == ["worker"] and workers["type"] == "A"
+    assert str(workers["port"]) == worker_env["TUBEWATCH_WORKER_METRICS_PORT"]
+    assert jobs["tubewatch-worker"].get("metrics_path", "/metrics") == "/metrics"
     assert prom["depends_on"]["api"]["condition"] == "service_healthy"
     assert prom["healthcheck"]["test"][0] == "CMD" and any(
         p.endswith(":9090") for p in prom["ports"]

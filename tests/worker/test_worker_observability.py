@@ -1,6 +1,7 @@
 """The worker's side of observability, through real worker processes: its log lines name the
 comparison job and the request that queued it; on Redis it sends Celery events and heartbeats
-(Flower and Celery exporters see it), on the local SQLite broker it runs as before."""
+(Flower and Celery exporters see it), on the local SQLite broker it runs as before; with a
+metrics port it serves its tasks' counts and durations, summed over its pool processes."""
 
 from __future__ import annotations
 
@@ -11,16 +12,29 @@ import time
 import uuid
 from typing import Any
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
+from prometheus_client.parser import text_string_to_metric_families
 
-from backend.core.broker import make_celery, send_comparison
+from backend.alarms.rules import DELIVER_TASK
+from backend.core.broker import COMPARE_TASK, make_celery, send_comparison
 from backend.core.logs import log_context
-from tests.backend.stack import Stack, WorkerProcess, auth, make_segment, start_worker, upload
+from tests.backend.stack import (
+    Stack,
+    WorkerProcess,
+    auth,
+    free_port,
+    make_segment,
+    start_worker,
+    upload,
+)
 from tests.worker.test_comparisons import CHANGED, REFERENCE
 
 NO_SUCH_JOB = 987_654_321
 """A comparison id no row has: the task claims nothing and logs that it skipped it (fast)."""
+NO_SUCH_MESSAGE = 987_654_321
+"""A webhook message id no row has: the delivery task finds nothing due (fast)."""
 
 
 def _wait_for_line(worker: WorkerProcess, needle: str, timeout_s: float = 60.0) -> str:
@@ -102,3 +116,47 @@ def test_on_the_sqlite_broker_events_stay_off(stack: Stack) -> None:
     conf = make_celery(stack.settings).conf
     on_redis = stack.mode == "postgres"
     assert conf.worker_send_task_events is on_redis and conf.task_send_sent_event is on_redis
+
+
+def test_with_a_metrics_port_the_worker_serves_its_tasks_counts_and_durations(
+    stack: Stack,
+) -> None:
+    # A queue of its own, so the session's worker takes none of these messages.
+    settings = stack.settings.model_copy(update={"queue_name": f"{stack.settings.queue_name}-m"})
+    port = free_port()
+    env = {"TUBEWATCH_QUEUE_NAME": settings.queue_name, "TUBEWATCH_WORKER_METRICS_PORT": str(port)}
+    worker = start_worker(dataclasses.replace(stack, env={**stack.env, **env}))
+    app = make_celery(settings)
+    try:
+        send_comparison(app, settings, NO_SUCH_JOB)
+        for _ in range(2):
+            app.send_task(DELIVER_TASK, args=[NO_SUCH_MESSAGE], queue=settings.queue_name)
+        _wait_for_line(worker, f"comparison {NO_SUCH_JOB} skipped", 30)
+        deadline = time.monotonic() + 30
+        while True:  # the pool process writes its values as each task ends
+            samples = _samples(httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=5).text)
+            if samples.get(("tubewatch_worker_tasks_total", DELIVER_TASK, "success")) == 2:
+                break
+            assert time.monotonic() < deadline, samples
+            time.sleep(0.2)
+    finally:
+        worker.stop()
+    # The tasks ran in the pool process; the main process's server summed its values.
+    assert samples[("tubewatch_worker_tasks_total", COMPARE_TASK, "success")] == 1
+    assert samples[("tubewatch_worker_tasks_received_total", COMPARE_TASK, "")] == 1
+    assert samples[("tubewatch_worker_tasks_received_total", DELIVER_TASK, "")] == 2
+    count = ("tubewatch_worker_task_duration_seconds_count", DELIVER_TASK, "success")
+    assert samples[count] == 2
+    assert 0 < samples[("tubewatch_worker_task_duration_seconds_sum", *count[1:])] < 30
+    assert not [k for k in samples if k[0] == "tubewatch_worker_tasks_total" and k[2] != "success"]
+
+
+def _samples(text: str) -> dict[tuple[str, str, str], float]:
+    """(sample name, task, outcome) -> value, from the Prometheus text of a scrape."""
+    out: dict[tuple[str, str, str], float] = {}
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if "task" in sample.labels and "le" not in sample.labels:
+                key = (sample.name, sample.labels["task"], sample.labels.get("outcome", ""))
+                out[key] = sample.value
+    return out
