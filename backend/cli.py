@@ -35,10 +35,16 @@ def _settings(args: argparse.Namespace) -> Settings:
 
 
 def _describe(settings: Settings) -> str:
+    store = (
+        f", files in s3://{settings.s3_bucket}/{settings.s3_prefix.lstrip('/')}"
+        if settings.storage == "s3"
+        else ""
+    )
     if settings.embedded:
-        return f"embedded: SQLite and a local broker in {settings.data_path}"
+        return f"embedded: SQLite and a local broker in {settings.data_path}{store}"
     broker = "Redis" if settings.uses_redis else settings.celery_broker_url.split("://")[0]
-    return f"distributed: database {settings.sqlalchemy_url.split('@')[-1]}, broker {broker}"
+    database = settings.sqlalchemy_url.split("@")[-1]
+    return f"distributed: database {database}, broker {broker}{store}"
 
 
 def _check_or_migrate(settings: Settings, migrate: bool | None) -> int:

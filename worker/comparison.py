@@ -27,7 +27,7 @@ import sqlalchemy as sa
 
 from backend.alarms.rules import on_comparison_done, on_comparison_failed
 from backend.core.context import ServiceContext
-from backend.core.storage import sha256_of
+from backend.core.storage import StorageUnavailableError, StoredFileMissingError, sha256_of
 from backend.models import Anomaly, Artefact, Comparison, Scan, Segment, utcnow
 from backend.services.chainage import file_to_tube_m
 from backend.services.history import track_comparison
@@ -46,10 +46,15 @@ MAX_ATTEMPTS = 5
 
 
 class TransientError(Exception):
-    """The database or broker is unreachable for now; the task should be retried."""
+    """The database, broker or store is unreachable for now; the task should be retried."""
 
 
-TRANSIENT = (sa.exc.OperationalError, sa.exc.InterfaceError, sa.exc.TimeoutError)
+TRANSIENT = (
+    sa.exc.OperationalError,
+    sa.exc.InterfaceError,
+    sa.exc.TimeoutError,
+    StorageUnavailableError,
+)
 
 
 def rows_matched(result: sa.Result[Any]) -> int:
@@ -171,15 +176,19 @@ def progress_writer(
 def _load_scan(ctx: ServiceContext, scan_id: int, path: str, sha256: str) -> PointCloud:
     from tubewatch.io import read_point_cloud
 
-    absolute = ctx.storage.absolute(path)
-    if not absolute.exists():
-        raise FileNotFoundError(f"the file of scan {scan_id} is missing from the store ({path})")
-    if sha256_of(absolute) != sha256:
-        raise ValueError(
-            f"the stored file of scan {scan_id} no longer matches its sha256 (corrupted or "
-            "replaced on disk); upload the scan again"
-        )
-    return read_point_cloud(absolute)
+    try:
+        # A local file for the reader: the stored file itself, or a download from S3.
+        with ctx.storage.local_copy(path) as local:
+            if sha256_of(local) != sha256:
+                raise ValueError(
+                    f"the stored file of scan {scan_id} no longer matches its sha256 "
+                    "(corrupted or replaced in the store); upload the scan again"
+                )
+            return read_point_cloud(local)
+    except StoredFileMissingError as exc:
+        raise FileNotFoundError(
+            f"the file of scan {scan_id} is missing from the store ({path})"
+        ) from exc
 
 
 def _given(stored: dict[str, Any] | None) -> ScannerGeometry | None:

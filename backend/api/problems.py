@@ -20,6 +20,7 @@ from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from backend.core.errors import DEFAULT_PROBLEMS, PROBLEM_BASE, ServiceError
+from backend.core.storage import StorageUnavailableError, StoredFileMissingError
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +113,26 @@ def install_problem_handlers(app: FastAPI) -> None:
         more = f" (and {len(exc.errors()) - 3} more)" if len(exc.errors()) > 3 else ""
         return problem_response(
             request, 422, _short(f"invalid request: {where}") + more, "validation", errors=errors
+        )
+
+    @app.exception_handler(StorageUnavailableError)
+    async def _store_down(request: Request, exc: StorageUnavailableError) -> JSONResponse:
+        log.warning("store unavailable for %s %s: %s", request.method, request.url.path, exc)
+        return problem_response(
+            request,
+            503,
+            # What is wrong (bucket, endpoint, credentials) is for the log and an admin's
+            # readiness details, not for every client.
+            "the file store is unavailable for now; try again (the server's log and an "
+            "admin's GET /api/v1/health/ready name the problem)",
+            "storage-unavailable",
+            headers={"Retry-After": "5"},
+        )
+
+    @app.exception_handler(StoredFileMissingError)
+    async def _file_gone(request: Request, exc: StoredFileMissingError) -> JSONResponse:
+        return problem_response(
+            request, 404, "a stored file is missing from the store", "not-found"
         )
 
     @app.exception_handler(sa.exc.OperationalError)

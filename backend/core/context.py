@@ -1,6 +1,6 @@
-"""What one process of the service holds: settings, the database, the file store and, when it
-sends tasks, a Celery producer. The API builds one at start-up; each worker process builds its
-own (``worker.context.current_context``) and never touches ``celery``."""
+"""What one process of the service holds: settings, the database, the store (local or S3) and,
+when it sends tasks, a Celery producer. The API builds one at start-up; each worker process
+builds its own (``worker.context.current_context``) and never touches ``celery``."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from backend.core.broker import make_celery
 from backend.core.db import make_engine, make_sessionmaker
 from backend.core.settings import Settings
-from backend.core.storage import Storage
+from backend.core.storage import Storage, open_storage
 from backend.core.throttle import Limiter
 
 
@@ -28,7 +28,7 @@ class ServiceContext:
     @classmethod
     def create(cls, settings: Settings) -> ServiceContext:
         engine = make_engine(settings)
-        return cls(settings, engine, make_sessionmaker(engine), Storage(settings.data_path))
+        return cls(settings, engine, make_sessionmaker(engine), open_storage(settings))
 
     @cached_property
     def celery(self) -> Celery:

@@ -3,22 +3,28 @@
 Embedded default (no DATABASE_URL, no REDIS_URL): SQLite, a SQLite-backed Celery broker and the
 stored files all live under ``data_dir``. Set DATABASE_URL (PostgreSQL) and REDIS_URL for the
 distributed mode, where any number of API and worker processes share one database, one broker
-and one data directory.
+and one data directory, or, with ``TUBEWATCH_STORAGE=s3``, one bucket of an S3-compatible store
+(``data_dir`` is then each process's local spool: temp files, run journals, a read cache).
 """
 
 from __future__ import annotations
 
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 from urllib.parse import urlsplit
 
-from pydantic import AliasChoices, Field, model_validator
+from pydantic import AliasChoices, Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy.engine import make_url
 
-# Passwords that ship in examples (docker-compose.yml defaults); refused outside development.
-KNOWN_DEFAULT_SECRETS = frozenset({"changethis", "postgres", "password", "tubewatch"})
+# Passwords that ship in examples (docker-compose.yml defaults, MinIO's own); refused outside
+# development.
+KNOWN_DEFAULT_SECRETS = frozenset({"changethis", "postgres", "password", "tubewatch", "minioadmin"})
+# S3 bucket names: 3-63 lower-case letters, digits, dots and hyphens, a letter or digit at
+# both ends (the rules every S3-compatible store shares).
+BUCKET_NAME = re.compile(r"^[a-z0-9][a-z0-9.-]{1,61}[a-z0-9]$")
 
 
 class Settings(BaseSettings):
@@ -41,6 +47,29 @@ class Settings(BaseSettings):
     queue_name: str = "tubewatch"
     redis_key_prefix: str = ""
     """Prefix for every broker key in Redis, so several deployments can share one server."""
+
+    # --- where scans, bags and artefacts are stored (backend.core.storage) ---------------
+    storage: Literal["local", "s3"] = "local"
+    """``local``: files under ``data_dir``; ``s3``: objects in ``s3_bucket``."""
+    s3_bucket: str | None = None
+    s3_prefix: str = ""
+    """Key prefix inside the bucket, so several deployments can share one (``site-a/``)."""
+    s3_endpoint_url: str | None = None
+    """An S3-compatible store's URL (MinIO: ``http://minio:9000``); unset for AWS S3."""
+    s3_region: str | None = Field(
+        default=None, validation_alias=AliasChoices("TUBEWATCH_S3_REGION", "AWS_DEFAULT_REGION")
+    )
+    s3_access_key_id: str | None = Field(
+        default=None,
+        validation_alias=AliasChoices("TUBEWATCH_S3_ACCESS_KEY_ID", "AWS_ACCESS_KEY_ID"),
+    )
+    """Unset (with the secret): boto3's own chain (profile, instance or task role)."""
+    s3_secret_access_key: SecretStr | None = Field(
+        default=None,
+        validation_alias=AliasChoices("TUBEWATCH_S3_SECRET_ACCESS_KEY", "AWS_SECRET_ACCESS_KEY"),
+    )
+    s3_cache_bytes: int = Field(default=2 * 1024**3, ge=0)
+    """Local read cache of objects the worker and the API read as files [B]; 0: none."""
 
     auto_migrate: bool = False
     """Run ``alembic upgrade head`` at start-up instead of refusing an unmigrated database."""
@@ -122,6 +151,30 @@ class Settings(BaseSettings):
     """How long a viewer link opens its comparison."""
 
     @model_validator(mode="after")
+    def _object_store_named(self) -> Settings:
+        if self.storage != "s3":
+            return self
+        if not self.s3_bucket:
+            raise ValueError(
+                "TUBEWATCH_STORAGE=s3 needs TUBEWATCH_S3_BUCKET (the bucket scans and "
+                "artefacts are stored in)"
+            )
+        if not BUCKET_NAME.match(self.s3_bucket):
+            raise ValueError(
+                f"TUBEWATCH_S3_BUCKET {self.s3_bucket!r} is not a bucket name: 3-63 lower-case "
+                "letters, digits, dots and hyphens"
+            )
+        if any(part in ("..", ".") for part in self.s3_prefix.split("/")):
+            raise ValueError(f"TUBEWATCH_S3_PREFIX {self.s3_prefix!r} may not hold . or ..")
+        if (self.s3_access_key_id is None) != (self.s3_secret_access_key is None):
+            raise ValueError(
+                "set both the S3 access key id and its secret key (TUBEWATCH_S3_ACCESS_KEY_ID "
+                "and TUBEWATCH_S3_SECRET_ACCESS_KEY, or AWS_ACCESS_KEY_ID and "
+                "AWS_SECRET_ACCESS_KEY), or neither"
+            )
+        return self
+
+    @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:
         if self.environment == "development":
             return self
@@ -135,6 +188,12 @@ class Settings(BaseSettings):
                     f"{name} uses the example password {str(password)!r}; "
                     f"set a real secret for the {self.environment} environment"
                 )
+        secret = self.s3_secret_access_key
+        if self.storage == "s3" and secret and secret.get_secret_value() in KNOWN_DEFAULT_SECRETS:
+            raise ValueError(
+                "the S3 secret key is an example one; set a real secret for the "
+                f"{self.environment} environment"
+            )
         return self
 
     @property

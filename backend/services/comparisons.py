@@ -3,7 +3,9 @@ artefacts and anomalies (an operator's review)."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +16,7 @@ from backend.core.broker import send_comparison
 from backend.core.context import ServiceContext
 from backend.core.db import get_or_404
 from backend.core.errors import ServiceError
+from backend.core.storage import StoredFileMissingError
 from backend.models import Anomaly, ApiToken, Artefact, Comparison, Scan, Segment, utcnow
 from backend.schemas import AnomalyPublic, AnomalyReview, ComparisonParams, ComparisonPublic
 
@@ -139,12 +142,20 @@ def artefact_of(session: Session, comparison: Comparison, name: str) -> Artefact
     return artefact
 
 
-def stored_path(ctx: ServiceContext, relative: str, what: str) -> Path:
-    """The absolute path of a stored file; 404 when it has gone from the store."""
-    path = ctx.storage.absolute(relative)
-    if not path.is_file():
-        raise ServiceError(404, f"the file of {what} is missing from the data directory")
-    return path
+def missing(what: str) -> ServiceError:
+    """The answer when a stored file named in the database has gone from the store."""
+    return ServiceError(404, f"the file of {what} is missing from the store")
+
+
+@contextlib.contextmanager
+def stored_copy(ctx: ServiceContext, relative: str, what: str) -> Iterator[Path]:
+    """A local file holding a stored file, for a reader, valid in the ``with`` block (the file
+    itself for the local store, a cached download for S3); 404 when it has gone."""
+    try:
+        with ctx.storage.local_copy(relative) as path:
+            yield path
+    except StoredFileMissingError as exc:
+        raise missing(what) from exc
 
 
 def review_anomaly(anomaly: Anomaly, review: AnomalyReview, token: ApiToken) -> None:

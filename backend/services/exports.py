@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session
 from backend.core.context import ServiceContext
 from backend.core.errors import ServiceError
 from backend.models import Anomaly, Artefact, Comparison
-from backend.services.comparisons import artefact_of, stored_path
+from backend.services.comparisons import artefact_of, stored_copy
 from backend.services.stream import journal_frames, read_state, run_dir
 from tubewatch.scan.protocol import (
     OdometryFrame,
@@ -61,9 +61,10 @@ def comparison_export(
     existing = session.scalar(
         sa.select(Artefact).where(Artefact.comparison_id == comparison.id, Artefact.name == name)
     )
-    if existing is not None and ctx.storage.absolute(existing.path).is_file():
+    if existing is not None and ctx.storage.exists(existing.path):
         return existing
-    artefact = ViewerArtefact.read(stored_path(ctx, viewer.path, "the viewer artefact"))
+    with stored_copy(ctx, viewer.path, "the viewer artefact") as path:
+        artefact = ViewerArtefact.read(path)
     kinds = anomaly_kinds(session, comparison.id)
     stored = ctx.storage.write(
         "artefacts", f".{fmt}", lambda path: write_comparison(path, artefact, kinds)

@@ -7,12 +7,14 @@ summarises it; nothing is measured again. Lengths in metres unless a name says m
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -22,14 +24,14 @@ from sqlalchemy.orm import Session
 from backend.core.context import ServiceContext
 from backend.core.db import get_or_404
 from backend.core.errors import ServiceError
-from backend.models import Comparison, Scan, Segment, Tube
+from backend.models import Artefact, Comparison, Scan, Segment, Tube
 from backend.schemas import AnomalyPublic, ComparisonPublic, DeviationProfilePublic, SegmentPublic
 from backend.services.chainage import file_to_tube_m
 from backend.services.comparisons import (
     anomalies_of,
     artefact_of,
     comparison_public,
-    stored_path,
+    stored_copy,
 )
 from backend.services.tubes import segment_public
 from tubewatch.io.decision import DecisionArtefact
@@ -149,19 +151,41 @@ def _decision_profile(
     }
 
 
-@lru_cache(maxsize=8)
-def _profile_cached(
-    path: str,
+PROFILE_CACHE_SIZE = 8
+"""Profiles kept in memory, by the content hashes of their artefacts and the request."""
+_profiles: OrderedDict[tuple[Any, ...], DeviationProfilePublic] = OrderedDict()
+_profiles_lock = threading.Lock()
+
+
+def _profile_key(
     sha256: str,
     comparison_id: int,
     file_to_tube: float,
     bin_m: float,
-    threshold_mm: float,
-    decision_path: str | None,
+    threshold_m: float,
     decision_sha256: str | None,
+) -> tuple[Any, ...]:
+    # Content hashes, not paths: a file read from S3 is a fresh download each time.
+    return (sha256, comparison_id, file_to_tube, bin_m, threshold_m, decision_sha256)
+
+
+def _cached(key: tuple[Any, ...]) -> DeviationProfilePublic | None:
+    with _profiles_lock:
+        found = _profiles.get(key)
+        if found is not None:
+            _profiles.move_to_end(key)
+        return found
+
+
+def _profile_of(
+    viewer_npz: Path,
+    comparison_id: int,
+    file_to_tube: float,
+    bin_m: float,
+    threshold_mm: float,
+    decision_npz: Path | None,
 ) -> DeviationProfilePublic:
-    del sha256, decision_sha256  # part of the cache key only: the store is content-addressed
-    viewer = ViewerArtefact.read(Path(path))
+    viewer = ViewerArtefact.read(viewer_npz)
     offset_m = float(viewer.origin[0]) + file_to_tube
     cmp_x, cmp_dev = viewer.comparison_points[:, 0], viewer.comparison_deviation_m
     ref_x, ref_dev = viewer.reference_points[:, 0], viewer.reference_deviation_m
@@ -178,10 +202,8 @@ def _profile_cached(
     ref_max, ref_p95 = _binned(ref_x, ref_dev, lo, bin_m, n_bins)
     centres = offset_m + lo + (np.arange(n_bins) + 0.5) * bin_m
     measures: dict[str, Any] = {}
-    if decision_path is not None:
-        measures = _decision_profile(
-            viewer, DecisionArtefact.read(Path(decision_path)), lo, bin_m, n_bins
-        )
+    if decision_npz is not None:
+        measures = _decision_profile(viewer, DecisionArtefact.read(decision_npz), lo, bin_m, n_bins)
     return DeviationProfilePublic(
         comparison_id=comparison_id,
         bin_m=bin_m,
@@ -208,19 +230,22 @@ def deviation_profile(
     decision_sha256: str | None = None,
 ) -> DeviationProfilePublic:
     """The deviation profile of a comparison from its viewer NPZ and, when it has one, its
-    decision NPZ (cached by content hash)."""
+    decision NPZ (cached by content hash: the store is content-addressed)."""
     if not bin_m > 0:
         raise ValueError(f"bin_m must be positive, got {bin_m}")
-    return _profile_cached(
-        str(viewer_npz),
-        sha256,
-        comparison_id,
-        file_to_tube,
-        bin_m,
-        threshold_m * 1000.0,
-        str(decision_npz) if decision_npz is not None else None,
-        decision_sha256,
-    )
+    if decision_npz is not None and decision_sha256 is None:
+        decision_sha256 = f"unhashed:{decision_npz}"
+    key = _profile_key(sha256, comparison_id, file_to_tube, bin_m, threshold_m, decision_sha256)
+    found = _cached(key)
+    if found is None:
+        found = _profile_of(
+            viewer_npz, comparison_id, file_to_tube, bin_m, threshold_m * 1000.0, decision_npz
+        )
+        with _profiles_lock:
+            _profiles[key] = found
+            while len(_profiles) > PROFILE_CACHE_SIZE:
+                _profiles.popitem(last=False)
+    return found
 
 
 def comparison_profile(
@@ -228,25 +253,35 @@ def comparison_profile(
 ) -> DeviationProfilePublic:
     """A finished comparison's deviation profile in tube chainage (409 before it is done)."""
     artefact = artefact_of(session, comparison, "viewer")
-    path = stored_path(ctx, artefact.path, f"the viewer artefact of comparison {comparison.id}")
-    decision_path, decision_sha = None, None
-    try:
+    decision: Artefact | None = None
+    # Stored before the decision was kept: the profile says so (decision False).
+    with contextlib.suppress(ServiceError):
         decision = artefact_of(session, comparison, "decision")
-        decision_path = stored_path(ctx, decision.path, "the decision artefact")
-        decision_sha = decision.sha256
-    except ServiceError:
-        pass  # stored before the decision was kept: the profile says so (decision False)
     shift = comparison_file_to_tube_m(session, comparison)
-    return deviation_profile(
-        path,
-        artefact.sha256,
-        shift,
-        comparison.threshold_m,
-        bin_m,
-        comparison_id=comparison.id,
-        decision_npz=decision_path,
-        decision_sha256=decision_sha,
+    decision_sha = decision.sha256 if decision is not None else None
+    key = _profile_key(
+        artefact.sha256, comparison.id, shift, bin_m, comparison.threshold_m, decision_sha
     )
+    if (found := _cached(key)) is not None:
+        return found  # no download from the store
+    what = f"the viewer artefact of comparison {comparison.id}"
+    with contextlib.ExitStack() as files:
+        path = files.enter_context(stored_copy(ctx, artefact.path, what))
+        decision_path = (
+            files.enter_context(stored_copy(ctx, decision.path, "the decision artefact"))
+            if decision is not None
+            else None
+        )
+        return deviation_profile(
+            path,
+            artefact.sha256,
+            shift,
+            comparison.threshold_m,
+            bin_m,
+            comparison_id=comparison.id,
+            decision_npz=decision_path,
+            decision_sha256=decision_sha,
+        )
 
 
 def tube_profile(
@@ -260,9 +295,8 @@ def tube_profile(
         if required:
             raise
         return None
-    data: dict[str, Any] = json.loads(
-        stored_path(ctx, artefact.path, "the tube artefact").read_text()
-    )
+    with stored_copy(ctx, artefact.path, "the tube artefact") as path:
+        data: dict[str, Any] = json.loads(path.read_text())
     shift = comparison_file_to_tube_m(session, comparison)
     data["chainage_m"] = [None if v is None else v + shift for v in data.get("chainage_m", [])]
     return data

@@ -2,7 +2,10 @@
 
 Durability (docs/stream-protocol.md, "Acknowledgement and resume"): every accepted frame is
 appended to the run's journal, ``<data_dir>/runs/<run_id>/journal.bin`` (the raw frames, back to
-back), and the journal is fsync'd before the ACK that covers it. The run's state (header, tube,
+back), and the journal is fsync'd before the ACK that covers it. Journals live in the store's
+local spool (the data directory) with either backend: an object store cannot append, and a PUT
+per ACK would put its latency on the mover's link (``backend.core.storage``). The scans cut
+from a run go to the store, local or S3, like uploads. The run's state (header, tube,
 segments done, mover chainage) is ``state.json`` next to it, replaced atomically (temp + rename).
 Everything else (validator, assembler, segmenter) is derived from the journal: a process that
 does not hold the run in memory (a restart, another API process) replays the journal first.
@@ -92,7 +95,8 @@ def _now() -> str:
 
 
 def runs_root(ctx: ServiceContext) -> Path:
-    return ctx.storage.root / RUNS_DIR
+    """Where this process's run journals are: the store's local spool, whatever the backend."""
+    return ctx.storage.spool / RUNS_DIR
 
 
 def run_dir(ctx: ServiceContext, run_id: str) -> Path:
@@ -469,7 +473,7 @@ class RunRegistry:
     the connected ones, and the thread that stores their cut segments (``app.state.runs``)."""
 
     def __init__(self) -> None:
-        self._runs: dict[tuple[Path, str], RunIngest] = {}  # by data directory and run id
+        self._runs: dict[tuple[Path, str], RunIngest] = {}  # by spool directory and run id
         self._guard = threading.Lock()
         self.connected: set[str] = set()
         """Run ids with a live connection or bag replay (the dashboard's "connected")."""
@@ -520,7 +524,7 @@ class RunRegistry:
         journal = directory / "journal.bin"
         journal_size = journal.stat().st_size if journal.exists() else 0
         with self._guard:
-            run = self._runs.get((ctx.storage.root, header.run_id))
+            run = self._runs.get((ctx.storage.spool, header.run_id))
         if run is not None and run.journal_bytes == journal_size and not run.broken:
             return run
         tube_id, segments = _tube_segments(ctx, header.tube_id)
@@ -538,13 +542,13 @@ class RunRegistry:
         run.replay_journal()  # frames stored before a restart (or by another process)
         run.save_state()
         with self._guard:
-            self._runs[(ctx.storage.root, header.run_id)] = run
+            self._runs[(ctx.storage.spool, header.run_id)] = run
         return run
 
     def forget(self, ctx: ServiceContext, run_id: str) -> None:
         """Drop a finished run from memory (its files stay)."""
         with self._guard:
-            self._runs.pop((ctx.storage.root, run_id), None)
+            self._runs.pop((ctx.storage.spool, run_id), None)
 
 
 def check_run_owner(state: dict[str, Any], run_id: str, token_id: int | None) -> None:

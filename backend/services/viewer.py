@@ -3,8 +3,6 @@ in the tube, and the viewer artefact's file (the viewer computes nothing of its 
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from sqlalchemy.orm import Session
 
 from backend.core.context import ServiceContext
@@ -16,7 +14,7 @@ from backend.services.comparisons import (
     anomalies_of,
     artefact_of,
     comparison_public,
-    stored_path,
+    stored_copy,
 )
 from backend.services.reports import comparison_file_to_tube_m
 from backend.services.tubes import segment_public
@@ -36,12 +34,11 @@ def viewer_link(
     )
 
 
-def viewer_file(ctx: ServiceContext, session: Session, comparison_id: int) -> tuple[Artefact, Path]:
-    """The viewer artefact of a finished comparison and where it is stored."""
+def viewer_file(session: Session, comparison_id: int) -> tuple[Artefact, str]:
+    """The viewer artefact of a finished comparison, and what to call it in a 404."""
     comparison = get_or_404(session, Comparison, comparison_id)
     artefact = artefact_of(session, comparison, "viewer")
-    what = f"the viewer artefact of comparison {comparison.id}"
-    return artefact, stored_path(ctx, artefact.path, what)
+    return artefact, f"the viewer artefact of comparison {comparison.id}"
 
 
 def viewer_session(
@@ -49,10 +46,12 @@ def viewer_session(
 ) -> ViewerSessionPublic:
     """The comparison a ticket opens, with its anomalies and the tube chainage of x = 0."""
     comparison = get_or_404(session, Comparison, ticket.comparison_id)
-    artefact, path = viewer_file(ctx, session, comparison.id)
+    artefact, what = viewer_file(session, comparison.id)
     segment = get_or_404(session, Segment, comparison.segment_id)
     tube = get_or_404(session, Tube, segment.tube_id)
-    offset_m = float(read_origin(path)[0]) + comparison_file_to_tube_m(session, comparison)
+    with stored_copy(ctx, artefact.path, what) as path:
+        origin_x = float(read_origin(path)[0])
+    offset_m = origin_x + comparison_file_to_tube_m(session, comparison)
     return ViewerSessionPublic(
         tube_name=tube.name,
         segment=segment_public(session, segment),

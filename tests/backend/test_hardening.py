@@ -22,7 +22,6 @@ from fastapi.testclient import TestClient
 
 from backend.api.app import create_app
 from backend.core.context import ServiceContext
-from backend.core.storage import Storage
 from backend.models import Artefact, Comparison, Scan, Segment, Tube
 from backend.schemas import MAX_ID, MAX_SKIP
 from tests.backend.scenes import tube_scan
@@ -69,7 +68,7 @@ def world(client: TestClient, tokens: dict[str, str]) -> dict[str, int]:
 
 
 def _stored(stack: Stack) -> tuple[list[str], list[str], list[str]]:
-    storage = Storage(stack.data_dir)
+    storage = stack.storage()
     tmp = sorted(p.name for p in storage.tmp_dir.iterdir())
     return storage.files("scans"), storage.files("bags"), tmp
 

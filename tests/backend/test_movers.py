@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from backend.core.storage import Storage
 from tests.backend.scenes import tube_scan
 from tests.backend.stack import Stack, auth, cloud_bytes, make_segment, upload
 from tubewatch.scan.types import PointCloud
@@ -143,13 +142,13 @@ def test_an_upload_naming_no_mover_is_refused_and_stores_nothing(
     stack: Stack, client: TestClient, tokens: dict[str, str], mover_id: str
 ) -> None:
     seg = make_segment(client, tokens["admin"])
-    files_before = Storage(stack.settings.data_path).files("scans")
+    files_before = stack.storage().files("scans")
     scan = cloud_bytes(tube_scan(seed=12, length_m=1.0))
     r = upload(client, tokens["mover"], seg["id"], scan, extra={"mover_id": mover_id})
     assert r.status_code == 422, r.text
     assert f"mover_id {mover_id!r}" in r.json()["detail"] or f"mover_id {mover_id}:" in r.text
     assert _scans(client, tokens["operator"], seg["id"]) == 0
-    assert Storage(stack.settings.data_path).files("scans") == files_before
+    assert stack.storage().files("scans") == files_before
 
 
 def test_without_a_mover_the_files_viewpoint_or_nothing(

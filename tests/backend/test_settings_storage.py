@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from backend.core.settings import Settings
-from backend.core.storage import Storage, sha256_of
+from backend.core.storage import LocalStorage, sha256_of
 
 
 def test_example_passwords_are_refused_outside_development() -> None:
@@ -33,7 +33,7 @@ def test_embedded_and_distributed_urls(tmp_path: Path) -> None:
 
 
 def test_store_is_content_addressed_and_never_shows_a_partial_file(tmp_path: Path) -> None:
-    store = Storage(tmp_path)
+    store = LocalStorage(tmp_path)
     payload = b"x" * (3 << 20)
 
     def write(path: Path) -> None:
@@ -59,7 +59,7 @@ def test_store_is_content_addressed_and_never_shows_a_partial_file(tmp_path: Pat
     assert not again.created and again.path == first.path
     assert list(store.tmp_dir.iterdir()) == []
     assert sha256_of(store.absolute(first.path)) == first.sha256
-    with pytest.raises(ValueError, match="leaves the data directory"):
+    with pytest.raises(ValueError, match="leaves the store"):
         store.absolute("../../etc/passwd")
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from backend.core.storage import Storage
+from backend.core.storage import LocalStorage
 from backend.models import Comparison, Scan
 from tests.backend.scenes import tube_scan
 from tests.backend.stack import Stack, auth, cloud_bytes, make_segment, upload
@@ -25,7 +25,7 @@ def segment(client: TestClient, tokens: dict[str, str]) -> dict:
 
 
 def _stored(stack: Stack) -> tuple[list[str], list[str]]:
-    storage = Storage(stack.data_dir)
+    storage = stack.storage()
     return storage.files("scans"), sorted(p.name for p in storage.tmp_dir.iterdir())
 
 
@@ -160,7 +160,9 @@ def test_good_upload_records_hash_counts_bounds_and_metadata(
     assert scan["captured_at"].startswith("2024-05-01T10:20:30")
     assert scan["is_reference"] and scan["became_reference"] and not scan["comparison_queued"]
     # Content-addressed, atomically moved in: the stored file is byte-identical.
-    stored = Storage(stack.data_dir).absolute(f"scans/{scan['sha256'][:2]}/{scan['sha256']}.pcd")
+    stored = LocalStorage(stack.data_dir).absolute(
+        f"scans/{scan['sha256'][:2]}/{scan['sha256']}.pcd"
+    )
     assert stored.read_bytes() == content
     op = auth(tokens["operator"])
     assert client.get(f"/api/v1/scans/{scan['id']}/file", headers=op).content == content

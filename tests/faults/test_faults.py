@@ -27,7 +27,6 @@ import httpx
 import pytest
 import sqlalchemy as sa
 
-from backend.core.storage import Storage
 from backend.models import Anomaly, Artefact, Comparison, Scan
 from tests.backend.scenes import tube_scan
 from tests.backend.stack import (
@@ -194,7 +193,7 @@ def test_the_api_killed_mid_upload_leaves_no_scan_and_no_orphan(tmp_path: Path) 
     with make_stack("embedded", tmp_path / "emb") as stack:
         admin, mover = stack.token("admin"), stack.token("mover")
         big = cloud_bytes(tube_scan(seed=43, length_m=6.0))
-        storage = Storage(stack.data_dir)
+        storage = stack.storage()
         with running(stack) as api, api.http(admin) as http:
             seg = make_segment(http, admin)
             conn = _send_part_of_an_upload(api.port, mover, seg["id"], big)
@@ -392,7 +391,7 @@ def test_a_full_disk_during_an_upload_and_a_result_write_is_clear_and_consistent
 ) -> None:
     with small_disk(tmp_path / "disk", 48) as disk, postgres_stack(disk / "data") as stack:
         admin, mover, operator = (stack.token(r) for r in ("admin", "mover", "operator"))
-        storage = Storage(stack.data_dir)
+        storage = stack.storage()
         with running(stack) as api, api.http(admin) as http:
             seg = make_segment(http, admin)
             filler = fill(stack.data_dir, 300_000)

@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 
 from backend.core.broker import make_celery, send_comparison
 from backend.core.context import ServiceContext
-from backend.core.storage import Storage
+from backend.core.storage import LocalStorage
 from backend.models import Anomaly, Comparison, Scan, utcnow
 from tests.backend.scenes import OBSTACLE, tube_scan
 from tests.backend.stack import (
@@ -216,7 +216,7 @@ def test_a_comparison_on_a_broken_scan_fails_with_its_reason(
     upload(client, tokens["mover"], seg["id"], REFERENCE, kind="reference")
     sick = cloud_bytes(tube_scan(seed=5))
     r = upload(client, tokens["mover"], seg["id"], sick, kind="comparison", extra={})
-    scan_path = Storage(stack.data_dir).absolute(
+    scan_path = LocalStorage(stack.data_dir).absolute(
         f"scans/{r.json()['sha256'][:2]}/{r.json()['sha256']}.pcd"
     )
     job = wait_for_comparison(client, op, r.json()["comparison"]["id"], worker=worker)

@@ -4,14 +4,15 @@ from typing import Annotated
 
 import sqlalchemy as sa
 from fastapi import APIRouter, Path
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, Response
 
 from backend.api.deps import ContextDep, Id, Limit, OperatorUser, SessionDep, Skip
 from backend.api.edge import BoundedRoute
+from backend.api.stored import stored_file_response
 from backend.core.db import get_or_404, page
 from backend.models import Anomaly, Comparison
 from backend.schemas import AnomaliesPublic, AnomalyPublic, ComparisonPublic
-from backend.services.comparisons import artefact_of, comparison_public, stored_path
+from backend.services.comparisons import artefact_of, comparison_public
 from backend.services.exports import ExportFormat, comparison_export
 
 router = APIRouter(prefix="/comparisons", tags=["comparisons"], route_class=BoundedRoute)
@@ -39,11 +40,13 @@ def artefact(
     _: OperatorUser,
     comparison_id: Id,
     name: Annotated[str, Path(max_length=64, pattern=r"^[a-z][a-z0-9_-]*$")],
-) -> FileResponse:
+) -> Response:
     """A stored artefact: ``viewer`` (NPZ for the 3D viewer) or ``aligned`` (the aligned scan)."""
     found = artefact_of(session, get_or_404(session, Comparison, comparison_id), name)
-    return FileResponse(
-        stored_path(ctx, found.path, f"artefact {name!r} of comparison {comparison_id}"),
+    return stored_file_response(
+        ctx,
+        found.path,
+        f"artefact {name!r} of comparison {comparison_id}",
         media_type=found.media_type,
         filename=f"comparison-{comparison_id}-{name}{found.path[found.path.rfind('.') :]}",
         headers={"X-Content-SHA256": found.sha256},
@@ -51,9 +54,7 @@ def artefact(
 
 
 @router.get("/{comparison_id}/viewer.npz", response_class=FileResponse)
-def viewer(
-    ctx: ContextDep, session: SessionDep, user: OperatorUser, comparison_id: Id
-) -> FileResponse:
+def viewer(ctx: ContextDep, session: SessionDep, user: OperatorUser, comparison_id: Id) -> Response:
     """The viewer's NPZ: reference_points, comparison_points (aligned), deviations, labels.
 
     Arrays are float32 in the segment's local frame (the reference scan's), see
@@ -65,14 +66,16 @@ def viewer(
 @router.get("/{comparison_id}/export.{fmt}", response_class=FileResponse)
 def export(
     ctx: ContextDep, session: SessionDep, _: OperatorUser, comparison_id: Id, fmt: ExportFormat
-) -> FileResponse:
+) -> Response:
     """The reference and the aligned comparison in one cloud for CloudCompare, PDAL or laspy:
     ``las`` / ``laz`` (LAS 1.4, extra bytes) or ``ply`` (scalar fields), with per point
     ``deviation_m``, ``label`` (0 unchanged, 1 appeared, 2 missing, 3 displaced), ``anomaly``
     (its index, -1 none) and ``source`` (1 reference, 2 comparison); reference frame, metres."""
     found = comparison_export(ctx, session, get_or_404(session, Comparison, comparison_id), fmt)
-    return FileResponse(
-        stored_path(ctx, found.path, f"the {fmt} export of comparison {comparison_id}"),
+    return stored_file_response(
+        ctx,
+        found.path,
+        f"the {fmt} export of comparison {comparison_id}",
         media_type=found.media_type,
         filename=f"comparison-{comparison_id}.{fmt}",
         headers={"X-Content-SHA256": found.sha256},

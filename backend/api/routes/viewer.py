@@ -7,10 +7,11 @@ ticket back in ``TICKET_HEADER`` and these routes check it (``backend.core.secur
 from __future__ import annotations
 
 from fastapi import APIRouter
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, Response
 
 from backend.api.deps import ContextDep, Id, OperatorUser, SessionDep, TicketDep
 from backend.api.edge import BoundedRoute
+from backend.api.stored import stored_file_response
 from backend.core.db import get_or_404
 from backend.models import Comparison
 from backend.schemas import ViewerLinkPublic, ViewerSessionPublic
@@ -42,11 +43,13 @@ def read_viewer_session(
 
 
 @router.get("/viewer/viewer.npz", response_class=FileResponse)
-def viewer_points(ctx: ContextDep, session: SessionDep, ticket: TicketDep) -> FileResponse:
+def viewer_points(ctx: ContextDep, session: SessionDep, ticket: TicketDep) -> Response:
     """For the viewer: the comparison's viewer NPZ (float32, segment-local), by ticket."""
-    artefact, path = viewer_file(ctx, session, ticket.comparison_id)
-    return FileResponse(
-        path,
+    artefact, what = viewer_file(session, ticket.comparison_id)
+    return stored_file_response(
+        ctx,
+        artefact.path,
+        what,
         media_type=artefact.media_type,
         headers={"X-Content-SHA256": artefact.sha256, "Cache-Control": "no-store"},
     )
