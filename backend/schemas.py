@@ -615,6 +615,10 @@ class HealthPublic(BaseModel):
     database: str
     migrations: str
     broker: str
+    storage: str = Field(
+        description="The file store: ``ok (local directory)``, ``ok (s3 s3://bucket/prefix)``, "
+        "or what is wrong with it."
+    )
     workers: int = Field(description="Worker processes seen within the staleness window.")
     version: str
 

@@ -10,6 +10,7 @@ sends a browser there.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -33,6 +34,7 @@ from backend.api.routes import api_router
 from backend.core.context import ServiceContext
 from backend.core.db import ensure_migrated
 from backend.core.settings import Settings, get_settings
+from backend.core.storage import StorageUnavailableError
 from backend.services.metrics import ApiMetrics, RequestMetrics
 from backend.services.stream import RunRegistry
 from backend.services.uploads import sweep_temp_files
@@ -40,6 +42,7 @@ from backend.services.uploads import sweep_temp_files
 STATIC_DIR = Path(__file__).resolve().parents[2] / "frontend" / "static"
 DOCS_ASSETS = Path(fastapi_offline.__file__).resolve().parent / "static"
 """Swagger UI's and ReDoc's scripts, styles and favicon as that package ships them."""
+log = logging.getLogger(__name__)
 PAGE_HEADERS = [(b"cache-control", b"no-cache")]
 """The dashboard's own; its policy and the other security headers are SecurityHeaders'."""
 
@@ -53,6 +56,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         ctx = ServiceContext.create(settings)
         try:
             ensure_migrated(settings, ctx.engine)
+            check_store_at_start(ctx)
         except Exception:
             ctx.close()
             raise
@@ -94,6 +98,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
     return app
+
+
+def check_store_at_start(ctx: ServiceContext) -> None:
+    """Refuse to start on a store that is misconfigured (no such bucket, credentials refused),
+    naming the problem; a store that is only unreachable now lets the API start not ready
+    (readiness says why), so the order in which a deployment's services come up is free."""
+    try:
+        ctx.storage.check()
+    except StorageUnavailableError as exc:
+        if not exc.misconfigured:
+            log.warning("the file store is unreachable at start-up: %s", exc)
+            return
+        raise RuntimeError(f"cannot start: {exc}") from exc
 
 
 def _add_docs(app: FastAPI) -> None:

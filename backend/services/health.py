@@ -1,4 +1,4 @@
-"""The checks behind GET /api/v1/health."""
+"""The checks behind GET /api/v1/health: database, migrations, broker, store, workers."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import sqlalchemy as sa
 import tubewatch
 from backend.core.context import ServiceContext
 from backend.core.db import migration_state
+from backend.core.storage import StorageUnavailableError
 from backend.models import WorkerHeartbeat, utcnow
 from backend.schemas import HealthPublic
 
@@ -26,6 +27,13 @@ def _broker(ctx: ServiceContext) -> str:
         return "ok (redis)"
     except redis.RedisError as exc:
         return f"unreachable: {exc}"
+
+
+def _storage(ctx: ServiceContext) -> str:
+    try:
+        return ctx.storage.check()
+    except StorageUnavailableError as exc:
+        return f"unavailable: {exc}"
 
 
 def check_health(ctx: ServiceContext) -> HealthPublic:
@@ -47,13 +55,20 @@ def check_health(ctx: ServiceContext) -> HealthPublic:
         database = f"unreachable: {type(exc).__name__}: {str(exc).splitlines()[0]}"
         migrations = "unknown"
     broker = _broker(ctx)
-    ok = database == "ok" and migrations == "at head" and not broker.startswith("unreachable")
+    storage = _storage(ctx)
+    ok = (
+        database == "ok"
+        and migrations == "at head"
+        and not broker.startswith("unreachable")
+        and storage.startswith("ok")
+    )
     return HealthPublic(
         status="ok" if ok else "degraded",
         mode="embedded" if ctx.settings.embedded else "distributed",
         database=database,
         migrations=migrations,
         broker=broker,
+        storage=storage,
         workers=workers,
         version=tubewatch.__version__,
     )

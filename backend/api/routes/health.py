@@ -1,7 +1,8 @@
 """Liveness and readiness for people and for container health checks (no token needed).
 
 ``/health/live``: the process answers (no dependency is asked). ``/health/ready``: the database
-answers and is migrated and the broker is reachable, 200 or 503; its details only for an admin.
+answers and is migrated, the broker is reachable and the file store (local or S3) usable, 200 or
+503; its details only for an admin.
 ``/health``: the older answer with the details for anyone (scripts and the demo wait on it).
 """
 
@@ -32,9 +33,10 @@ def live() -> LivePublic:
 
 @router.get("/health/ready", response_model=ReadinessPublic, response_model_exclude_none=True)
 def ready(ctx: ContextDep, is_admin: IsAdminDep, response: Response) -> ReadinessPublic:
-    """200 when the database answers and is migrated and the broker is reachable, else 503.
-    Anyone learns ready or not; an admin token also gets the checks (mode, broker, workers,
-    version). Live workers are reported, not required: without them uploads still queue."""
+    """200 when the database answers and is migrated, the broker is reachable and the store
+    usable, else 503. Anyone learns ready or not; an admin token also gets the checks (mode,
+    broker, storage, workers, version). Live workers are reported, not required: without
+    them uploads still queue."""
     report = check_health(ctx)
     if report.status != "ok":
         response.status_code = 503
