@@ -28,6 +28,7 @@ from sqlalchemy.engine import make_url
 
 from backend.core.db import make_engine, make_sessionmaker, migrate
 from backend.core.settings import Settings
+from backend.core.storage import Storage, open_storage
 from tubewatch.io import write_point_cloud
 from tubewatch.scan.types import PointCloud
 
@@ -62,6 +63,10 @@ class Stack:
         finally:
             engine.dispose()
 
+    def storage(self) -> Storage:
+        """The deployment's store (local directory or S3), as its processes open it."""
+        return open_storage(self.settings)
+
     def token(self, role: str, name: str = "") -> str:
         from backend.cli import create_admin_token
 
@@ -69,7 +74,7 @@ class Stack:
 
 
 def _base_env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("TUBEWATCH_")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("TUBEWATCH_", "AWS_"))}
     env.pop("DATABASE_URL", None)
     env.pop("REDIS_URL", None)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
@@ -96,6 +101,13 @@ def _settings_env(settings: Settings) -> dict[str, str]:
         env["REDIS_URL"] = settings.redis_url
     if settings.redis_key_prefix:
         env["TUBEWATCH_REDIS_KEY_PREFIX"] = settings.redis_key_prefix
+    env["TUBEWATCH_STORAGE"] = settings.storage
+    for name in ("s3_bucket", "s3_prefix", "s3_endpoint_url", "s3_region", "s3_access_key_id"):
+        if getattr(settings, name):
+            env[f"TUBEWATCH_{name.upper()}"] = str(getattr(settings, name))
+    if settings.s3_secret_access_key is not None:
+        env["TUBEWATCH_S3_SECRET_ACCESS_KEY"] = settings.s3_secret_access_key.get_secret_value()
+    env["TUBEWATCH_S3_CACHE_BYTES"] = str(settings.s3_cache_bytes)
     return env
 
 
@@ -112,13 +124,16 @@ TEST_TIMINGS = dict(
 
 
 @contextlib.contextmanager
-def embedded_stack(tmp: Path, migrated: bool = True) -> Iterator[Stack]:
+def embedded_stack(
+    tmp: Path, migrated: bool = True, storage: dict[str, Any] | None = None
+) -> Iterator[Stack]:
     settings = Settings(
         data_dir=tmp,
         database_url=None,
         redis_url=None,
         queue_name=f"tw-test-{uuid.uuid4().hex[:8]}",
         **TEST_TIMINGS,
+        **(storage or {}),
     )
     if migrated:
         migrate(settings)
@@ -136,7 +151,9 @@ def _admin_url() -> str:
 
 
 @contextlib.contextmanager
-def postgres_stack(tmp: Path, migrated: bool = True) -> Iterator[Stack]:
+def postgres_stack(
+    tmp: Path, migrated: bool = True, storage: dict[str, Any] | None = None
+) -> Iterator[Stack]:
     """A fresh database tw_test_<random> on the DATABASE_URL server, dropped afterwards."""
     tmp.mkdir(parents=True, exist_ok=True)
     admin = make_url(_admin_url()).set(drivername="postgresql+psycopg")
@@ -152,6 +169,7 @@ def postgres_stack(tmp: Path, migrated: bool = True) -> Iterator[Stack]:
         redis_key_prefix=prefix,
         queue_name=f"tw-test-{uuid.uuid4().hex[:8]}",
         **TEST_TIMINGS,
+        **(storage or {}),
     )
     try:
         if migrated:
@@ -177,9 +195,13 @@ def _drop_redis_keys(url: str, prefix: str, queue: str) -> None:
 
 
 @contextlib.contextmanager
-def make_stack(mode: str, tmp: Path, migrated: bool = True) -> Iterator[Stack]:
+def make_stack(
+    mode: str, tmp: Path, migrated: bool = True, storage: dict[str, Any] | None = None
+) -> Iterator[Stack]:
+    """A stack of ``mode``; ``storage``: Settings fields of its store (default: the local
+    directory; ``{"storage": "s3", "s3_bucket": ..., ...}`` for an S3 one)."""
     factory = embedded_stack if mode == "embedded" else postgres_stack
-    with factory(tmp, migrated) as stack:
+    with factory(tmp, migrated, storage) as stack:
         yield stack
 
 
