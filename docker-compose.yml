@@ -1,14 +1,17 @@
-# TubeWatch, distributed: PostgreSQL, Redis, a prestart migration, the API, the workers, the
-# 3D viewer and Prometheus, the API and workers sharing one data volume for scans and artefacts.
+# TubeWatch, distributed: PostgreSQL, Redis, MinIO (the object store of scans, bags and
+# artefacts), a prestart migration, the API, the workers, the 3D viewer and Prometheus. The
+# data volume is each process's local spool only: temp files, mover-run journals, a read cache.
 #
-#   POSTGRES_PASSWORD=... docker compose up --build --scale worker=2
+#   POSTGRES_PASSWORD=... MINIO_ROOT_PASSWORD=... docker compose up --build --scale worker=2
 #   dashboard http://localhost:8000/ (TUBEWATCH_PUBLIC_URL), viewer http://localhost:8080
 #   (TUBEWATCH_VIEWER_URL: where the viewer links handed to browsers point), Prometheus
 #   http://localhost:9090 (scraping the API's /metrics, deploy/prometheus.yml)
 #   docker compose exec api python -m backend.cli token create --role admin
 #
-# There is no default password: compose refuses to start without POSTGRES_PASSWORD, and the
-# service refuses example passwords outside development (TUBEWATCH_ENVIRONMENT).
+# There is no default password: compose refuses to start without POSTGRES_PASSWORD and
+# MINIO_ROOT_PASSWORD, and the service refuses example passwords outside development
+# (TUBEWATCH_ENVIRONMENT). The API and workers use MinIO's root user here; give them a user of
+# their own, limited to the bucket, where more than TubeWatch uses the store.
 
 name: tubewatch
 
@@ -21,6 +24,12 @@ x-service-env: &service-env
   TUBEWATCH_PUBLIC_URL: ${TUBEWATCH_PUBLIC_URL:-http://localhost:8000}
   TUBEWATCH_VIEWER_URL: ${TUBEWATCH_VIEWER_URL:-http://localhost:8080}
   TUBEWATCH_LOG_FORMAT: ${TUBEWATCH_LOG_FORMAT:-json}
+  TUBEWATCH_STORAGE: s3
+  TUBEWATCH_S3_BUCKET: ${TUBEWATCH_S3_BUCKET:-tubewatch}
+  TUBEWATCH_S3_ENDPOINT_URL: http://minio:9000
+  TUBEWATCH_S3_REGION: us-east-1
+  AWS_ACCESS_KEY_ID: ${MINIO_ROOT_USER:-tubewatch}
+  AWS_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD}
 
 x-app: &app
   build:
@@ -60,6 +69,37 @@ services:
       retries: 12
     restart: unless-stopped
 
+  minio:
+    image: minio/minio:RELEASE.2025-04-22T22-12-26Z
+    command: ["server", "/data", "--console-address", ":9001"]
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-tubewatch}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD}
+    volumes:
+      - minio-data:/data
+    ports:
+      - "${TUBEWATCH_MINIO_CONSOLE_PORT:-9001}:9001"
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+    restart: unless-stopped
+
+  minio-init:
+    # The bucket, made once (the API refuses to start on a bucket that does not exist).
+    image: minio/minio:RELEASE.2025-04-22T22-12-26Z
+    entrypoint: ["/bin/sh", "-c"]
+    command: ["mc alias set store http://minio:9000 \"$$MINIO_ROOT_USER\" \"$$MINIO_ROOT_PASSWORD\" && mc mb --ignore-existing \"store/$$BUCKET\""]
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-tubewatch}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD}
+      BUCKET: ${TUBEWATCH_S3_BUCKET:-tubewatch}
+    restart: "no"
+    depends_on:
+      minio:
+        condition: service_healthy
+
   prestart:
     <<: *app
     command: ["python", "-m", "backend.prestart"]
@@ -79,6 +119,8 @@ services:
         condition: service_completed_successfully
       redis:
         condition: service_healthy
+      minio-init:
+        condition: service_completed_successfully
     healthcheck:
       test: ["CMD", "python", "-c",
              "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/api/v1/health/ready', timeout=4).status != 200)"]
@@ -117,6 +159,8 @@ services:
         condition: service_completed_successfully
       redis:
         condition: service_healthy
+      minio-init:
+        condition: service_completed_successfully
     healthcheck:
       test: ["CMD-SHELL", "python -m celery -A worker.app inspect ping --timeout 5 -d worker@$$HOSTNAME"]
       interval: 30s
@@ -145,6 +189,7 @@ services:
 
 volumes:
   tubewatch-data:
+  minio-data:
   postgres-data:
   redis-data:
   prometheus-data:

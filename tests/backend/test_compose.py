@@ -96,7 +96,7 @@ def test_compose_structure_health_checks_prestart_and_volumes() -> None:
     assert "WORKDIR /srv/tubewatch" in dockerfile.split("FROM python:3.11-slim\n")[-1]
     # Interpolations are well formed, and the password has no default.
     for var in re.findall(r"\$\{([^}]*)\}", text):
-        assert re.fullmatch(r"[A-Z_]+(:?[-?][^}]*)?", var), var
+        assert re.fullmatch(r"[A-Z][A-Z0-9_]*(:?[-?][^}]*)?", var), var
     assert "${POSTGRES_PASSWORD:?" in text and "POSTGRES_PASSWORD:-" not in text
 
 
@@ -142,3 +142,47 @@ def test_promtool_accepts_the_scrape_config() -> None:
         text=True,
     )
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_compose_stores_in_minio_with_its_bucket_made_before_the_service_starts() -> None:
+    yaml = pytest.importorskip("yaml")
+    from backend.core.settings import Settings
+
+    text = COMPOSE.read_text()
+    services = yaml.safe_load(text)["services"]
+    minio, init = services["minio"], services["minio-init"]
+    assert minio["healthcheck"]["test"][0] == "CMD" and "minio-data:/data" in minio["volumes"]
+    assert init["depends_on"]["minio"]["condition"] == "service_healthy"
+    assert init["image"] == minio["image"]  # its mc makes the bucket
+    bucket_var = init["environment"]["BUCKET"]
+    assert "mc mb --ignore-existing" in init["command"][0] and "$$BUCKET" in init["command"][0]
+    for name in ("api", "worker"):
+        env = services[name]["environment"]
+        assert services[name]["depends_on"]["minio-init"]["condition"] == (
+            "service_completed_successfully"
+        )
+        assert env["TUBEWATCH_STORAGE"] == "s3" and env["TUBEWATCH_S3_BUCKET"] == bucket_var
+        # The endpoint is the minio service at the port its server listens on (9000).
+        assert env["TUBEWATCH_S3_ENDPOINT_URL"] == "http://minio:9000"
+        assert env["AWS_ACCESS_KEY_ID"] == minio["environment"]["MINIO_ROOT_USER"]
+        assert env["AWS_SECRET_ACCESS_KEY"] == minio["environment"]["MINIO_ROOT_PASSWORD"]
+        # The service accepts these settings (variables at their defaults, a real password).
+        resolved = {
+            k: re.sub(r"\$\{[A-Z0-9_]+:[-?]([^}]*)\}", r"\1", v).replace(
+                "set MINIO_ROOT_PASSWORD", "a-real-secret"
+            )
+            for k, v in env.items()
+            if k.startswith(("TUBEWATCH_S3", "TUBEWATCH_STORAGE", "AWS_"))
+        }
+        settings = Settings(
+            **{
+                k.removeprefix("TUBEWATCH_").lower(): v
+                for k, v in resolved.items()
+                if k.startswith("TUBEWATCH_")
+            },  # fmt: skip
+            s3_access_key_id=resolved["AWS_ACCESS_KEY_ID"],
+            s3_secret_access_key=resolved["AWS_SECRET_ACCESS_KEY"],
+        )
+        assert settings.storage == "s3" and settings.s3_bucket == "tubewatch"
+    assert "${MINIO_ROOT_PASSWORD:?" in text and "MINIO_ROOT_PASSWORD:-" not in text
+    assert "minio-data" in yaml.safe_load(text)["volumes"]
