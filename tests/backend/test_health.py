@@ -31,6 +31,7 @@ def test_readiness_tells_anyone_ready_and_only_an_admin_why(
     assert details["mode"] == ("embedded" if stack.mode == "embedded" else "distributed")
     assert details["database"] == "ok" and details["migrations"] == "at head"
     assert details["workers"] == 0 and details["version"]
+    assert details["storage"] == "ok (local directory)"  # S3's: tests/backend/test_s3_storage.py
     if stack.mode == "postgres":
         assert details["broker"] == "ok (redis)"
     # The older route answers as before, details and all.
