@@ -387,16 +387,19 @@ def deployment(
         api = _serve(stack, port, log)
         try:
             base = f"http://127.0.0.1:{port}"
+            tokens = {role: stack.token(role) for role in ("mover", "operator", "admin")}
             deadline = time.monotonic() + 90
             while True:
                 assert api.poll() is None, log.read_text()[-3000:]
                 with contextlib.suppress(httpx.HTTPError, ValueError, KeyError):
-                    health = httpx.get(f"{base}/api/v1/health", timeout=2).json()
+                    # The worker count is an admin's detail.
+                    health = httpx.get(
+                        f"{base}/api/v1/health", headers=auth(tokens["admin"]), timeout=2
+                    ).json()
                     if health["status"] == "ok" and health["workers"] >= 1:
                         break
                 assert time.monotonic() < deadline, log.read_text()[-3000:]
                 time.sleep(0.3)
-            tokens = {role: stack.token(role) for role in ("mover", "operator", "admin")}
             yield S3Deployment(stack, base, tokens, worker, worker_dir, log)
         finally:
             api.terminate()
