@@ -296,7 +296,15 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
     on_progress = progress_writer(ctx, comparison_id, owner)
     try:
         on_progress(0.0, "load")
-        params = PipelineParams.model_validate(params_json)
+        # Parameters queued by an earlier version may name fields removed since: dropped
+        # (and the parameters actually used stored with the result) instead of failing.
+        params, dropped = PipelineParams.from_stored(params_json)
+        if dropped:
+            log.warning(
+                "comparison %s: stored parameters no longer used, dropped: %s",
+                comparison_id,
+                ", ".join(dropped),
+            )
         ref_cloud = _load_scan(ctx, *ref_file)
         cmp_cloud = _load_scan(ctx, *cmp_file)
         on_progress(LOAD_END, "register")
@@ -346,31 +354,22 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
         )
         for a in result.anomalies
     ]
+    octet = "application/octet-stream"
+    stored_files = (
+        ("viewer", viewer, octet),
+        ("decision", decision, octet),
+        ("tube", tube_file, "application/json"),
+    )
     artefacts = [
         Artefact(
             comparison_id=comparison_id,
-            name="viewer",
-            path=viewer.path,
-            sha256=viewer.sha256,
-            size_bytes=viewer.size_bytes,
-            media_type="application/octet-stream",
-        ),
-        Artefact(
-            comparison_id=comparison_id,
-            name="decision",
-            path=decision.path,
-            sha256=decision.sha256,
-            size_bytes=decision.size_bytes,
-            media_type="application/octet-stream",
-        ),
-        Artefact(
-            comparison_id=comparison_id,
-            name="tube",
-            path=tube_file.path,
-            sha256=tube_file.sha256,
-            size_bytes=tube_file.size_bytes,
-            media_type="application/json",
-        ),
+            name=name,
+            path=stored.path,
+            sha256=stored.sha256,
+            size_bytes=stored.size_bytes,
+            media_type=media_type,
+        )
+        for name, stored, media_type in stored_files
     ]
     with ctx.sessions.begin() as session:
         mine = session.execute(
@@ -384,6 +383,7 @@ def _run_claimed(ctx: ServiceContext, comparison_id: int, owner: str) -> Outcome
                 status="done",
                 progress=1.0,
                 stage="done",
+                params=params.model_dump(mode="json"),
                 registration=_finite_or_none(result.registration.to_json_dict()),
                 timings_s=_finite_or_none(dict(result.timings_s)),
                 tube_summary=tube_json["summary"],

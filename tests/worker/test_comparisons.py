@@ -260,6 +260,34 @@ def test_a_task_run_twice_leaves_one_set_of_anomalies(
     assert [(i, k) for _, i, k in after] == [(i, k) for _, i, k in before]
 
 
+def test_a_job_queued_by_an_earlier_version_runs_with_its_retired_fields_dropped(
+    client: TestClient, stack: Stack, tokens: dict[str, str], changed_job: tuple[dict, dict]
+) -> None:
+    _, job = changed_job
+    before = _anomaly_rows(stack, job["id"])
+    engine = stack.engine()
+    with engine.begin() as conn:
+        params = conn.execute(
+            sa.select(Comparison.params).where(Comparison.id == job["id"])
+        ).scalar_one()
+        # ``objects.min_extent_m`` was stored with every job until it was removed (never read).
+        params["objects"]["min_extent_m"] = 0.05
+        conn.execute(sa.update(Comparison).where(Comparison.id == job["id"]).values(params=params))
+    ctx = ServiceContext.create(stack.settings)
+    try:
+        assert run_comparison(ctx, job["id"], force=True).status == "done"
+    finally:
+        ctx.close()
+    with engine.connect() as conn:
+        used = conn.execute(
+            sa.select(Comparison.params).where(Comparison.id == job["id"])
+        ).scalar_one()
+    engine.dispose()
+    assert "min_extent_m" not in used["objects"]  # the result keeps what was actually used
+    assert used["threshold_m"] == params["threshold_m"]
+    assert _anomaly_rows(stack, job["id"]) == before
+
+
 def test_two_deliveries_at_once_run_the_job_once(
     client: TestClient, stack: Stack, tokens: dict[str, str], worker: WorkerProcess
 ) -> None:
