@@ -285,7 +285,8 @@ def test_a_job_queued_by_an_earlier_version_runs_with_its_retired_fields_dropped
     engine.dispose()
     assert "min_extent_m" not in used["objects"]  # the result keeps what was actually used
     assert used["threshold_m"] == params["threshold_m"]
-    assert _anomaly_rows(stack, job["id"]) == before
+    after = _anomaly_rows(stack, job["id"])  # rows are replaced: new ids, the same anomalies
+    assert [(i, k) for _, i, k in after] == [(i, k) for _, i, k in before]
 
 
 def test_two_deliveries_at_once_run_the_job_once(
