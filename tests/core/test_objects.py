@@ -123,3 +123,37 @@ def test_points_in_the_envelope_become_a_critical_intrusion() -> None:
         ("intrusion", "critical", True)
     ]
     assert (out.comparison_labels[200:] == 0).all()
+
+
+def test_a_single_sparse_line_is_unconfirmed_unless_it_is_part_of_a_displaced_object() -> None:
+    # Lines 10 cm apart: a group seen on one of them alone is not raised, and counted.
+    sparse = {"comparison_line_spacing_m": 0.10, "reference_line_spacing_m": 0.01}
+    face = _line(4.0)
+    dev = np.full(len(face), 0.05, np.float32)
+    changed = np.ones(len(face), bool)
+    none = np.zeros((0, 3))
+    lone = build_anomalies(
+        face,
+        dev,
+        group_points(face, changed, PARAMS, 4),
+        none,
+        np.zeros(0, np.float32),
+        group_points(none, np.zeros(0, bool), PARAMS, 4),
+        PARAMS,
+        **sparse,
+    )
+    assert lone.anomalies == [] and lone.unconfirmed == 1
+    # The same line beside a group gone from the reference (densely sampled there): the object
+    # moved; the line is its new place, one displaced anomaly and nothing left unconfirmed.
+    old = blob((4.0, -0.62, 0.5), 200, 0.08)
+    moved = build_anomalies(
+        face,
+        dev,
+        group_points(face, changed, PARAMS, 4),
+        old,
+        np.full(len(old), 0.05, np.float32),
+        group_points(old, np.ones(len(old), bool), PARAMS, 4),
+        PARAMS,
+        **sparse,
+    )
+    assert [a.kind for a in moved.anomalies] == ["displaced"] and moved.unconfirmed == 0

@@ -212,22 +212,10 @@ def build_anomalies(
 
     # Groups come down to ``min_partner_points``; only those of ``min_points`` stand alone,
     # and with sparse lines only those seen on two lines.
-    unconfirmed: list[int] = []
-
-    def stands(g: _Group, spacing: float, other: NDArray[np.float64]) -> bool:
-        lo, hi = g.bbox
-        if len(g.points) < params.min_points:
-            return False
-        one_line = (hi[0] - lo[0]) < 0.5 * spacing
-        if not one_line or spacing <= params.single_line_max_spacing_m:
-            return True
-        # Seen on one line where lines are sparse: the other scan's lines either side are
-        # too far apart to vouch that nothing was there. Counted as unconfirmed, not raised.
-        unconfirmed.append(len(g.points))
-        return False
-
-    big_a = [stands(a, comparison_line_spacing_m, ref) for a in appeared]
-    big_m = [stands(m, reference_line_spacing_m, cmp) for m in missing]
+    verdict_a = [_verdict(a, comparison_line_spacing_m, params) for a in appeared]
+    verdict_m = [_verdict(m, reference_line_spacing_m, params) for m in missing]
+    big_a = [v == "stands" for v in verdict_a]
+    big_m = [v == "stands" for v in verdict_m]
     # Pair each missing group with the nearest appeared group within reach: a displacement.
     pairs: dict[int, int] = {}
     taken: set[int] = set()
@@ -323,7 +311,29 @@ def build_anomalies(
         if mi not in pairs and mi not in gone_with and big_m[mi]:
             gone: AnomalyKind = "displaced" if _present_nearby(m, cmp, params) else "missing"
             add(gone, [], [mi])
-    return Objects(anomalies, cmp_labels, ref_labels, len(unconfirmed))
+    # Single-line groups that no anomaly took in (a part of a displaced object is not one).
+    unconfirmed = sum(
+        v == "unconfirmed" and ai not in taken for ai, v in enumerate(verdict_a)
+    ) + sum(
+        v == "unconfirmed" and mi not in pairs and mi not in gone_with
+        for mi, v in enumerate(verdict_m)
+    )
+    return Objects(anomalies, cmp_labels, ref_labels, unconfirmed)
+
+
+def _verdict(
+    g: _Group, spacing_m: float, params: ObjectParams
+) -> Literal["stands", "small", "unconfirmed"]:
+    """Whether a group may stand alone as an anomaly: big enough, and where lines are sparse
+    seen on two lines. Seen on one sparse line only, the other scan's lines either side are too
+    far apart to vouch that nothing was there: unconfirmed, not raised."""
+    if len(g.points) < params.min_points:
+        return "small"
+    lo, hi = g.bbox
+    one_line = (hi[0] - lo[0]) < 0.5 * spacing_m
+    if one_line and spacing_m > params.single_line_max_spacing_m:
+        return "unconfirmed"
+    return "stands"
 
 
 @dataclass(frozen=True, eq=False)
