@@ -33,7 +33,7 @@ from scipy.spatial import cKDTree
 
 from tubewatch.compare.free_space import FreeSpaceParams, free_space_test, polar
 from tubewatch.compare.scan_model import ScanModel
-from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes, pack_keys, voxel_coords
+from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes, voxel_coords
 
 XBound = Callable[[NDArray[np.float64]], NDArray[np.float64]]
 """How far registration's x may be off (metres) at points (K, 3) of the reference frame."""
@@ -109,7 +109,7 @@ def tolerance(
         # before a ceiling) make B's evidence of free space unsure. A's own roughness is not
         # used: a new object is rough against what surrounds it.
         planes_b = fit_planes(b.planes, min_points=4)
-        vox = b.planes.lookup(pack_keys(voxel_coords(centroids, b.planes.size_m)))
+        vox = b.planes.lookup_coords(voxel_coords(centroids, b.planes.size_m))
         local = np.where(vox >= 0, planes_b.sigma_m[np.maximum(vox, 0)], sb)
         tol = tol + params.roughness_k * np.sqrt(np.maximum(local**2 - sb**2, 0.0))
     return np.asarray(tol)
@@ -194,7 +194,7 @@ def _deviation_to_planes(
     usable = np.flatnonzero(planes.well_defined)
     if len(usable) == 0:
         return np.full(len(points), np.nan, np.float32)
-    here = other.lookup(pack_keys(voxel_coords(own.means, other.size_m)))
+    here = other.lookup_coords(voxel_coords(own.means, other.size_m))
     vox_plane = np.where(here >= 0, here, 0)
     found = (here >= 0) & planes.well_defined[vox_plane]
     rest = np.flatnonzero(~found)

@@ -62,6 +62,8 @@ class VoxelMap:
     plane_cache: dict[tuple[int, bool], Planes] = field(default_factory=dict, repr=False)
     """Planes already fitted to this map, by (min_points, pooled): registration and detection
     share one reference map."""
+    _dense: list[_DenseIndex | None] = field(default_factory=list, repr=False)
+    """The dense index of :meth:`dense_index`, once built ([None]: the box is too large)."""
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -72,6 +74,68 @@ class VoxelMap:
         idx = np.minimum(idx, len(self.keys) - 1)
         found = self.keys[idx] == keys if len(self.keys) else np.zeros(len(keys), bool)
         return np.where(found, idx, -1)
+
+    def dense_index(self) -> _DenseIndex | None:
+        """The map's voxels in a dense box (built once; None when the box would be too large
+        or the map is empty): the lookups of registration and detection then cost one gather
+        instead of a binary search over the keys."""
+        if not self._dense:
+            self._dense.append(_DenseIndex.of(self.coords) if len(self.keys) else None)
+        return self._dense[0]
+
+    def lookup_coords(self, coords: NDArray[np.int64]) -> NDArray[np.intp]:
+        """Voxel index of each voxel (N, 3) int64, -1 where empty: :meth:`lookup` of
+        ``pack_keys(coords)``, through the dense index where there is one."""
+        dense = self.dense_index()
+        if dense is None:
+            return self.lookup(pack_keys(coords))
+        return dense.find(coords)
+
+
+_DENSE_INDEX_CELLS_MAX = 64_000_000
+"""Cells of a dense index at most (int32: 256 MB); a 120 m tube at 5 cm voxels has 15 M."""
+
+
+@dataclass(frozen=True, eq=False)
+class _DenseIndex:
+    """Voxel index by position in a box one voxel larger on every side than the occupied one.
+
+    lo: (3,) the box's first voxel; dims: (3,) its size in voxels; table: (prod(dims),) int32,
+    the voxel's index in the map or -1. The margin is empty, so a neighbour of any occupied
+    voxel lies inside, and a voxel outside the box clipped onto it finds -1 there.
+    """
+
+    lo: NDArray[np.int64]
+    dims: NDArray[np.int64]
+    table: NDArray[np.int32]
+
+    @classmethod
+    def of(cls, coords: NDArray[np.int64]) -> _DenseIndex | None:
+        lo = coords.min(axis=0) - 1
+        dims = coords.max(axis=0) - lo + 2
+        if float(np.prod(dims.astype(np.float64))) > _DENSE_INDEX_CELLS_MAX:
+            return None
+        table = np.full(int(np.prod(dims)), -1, dtype=np.int32)
+        index = cls(lo, dims, table)
+        table[index.linear(coords)] = np.arange(len(coords), dtype=np.int32)
+        return index
+
+    def linear(self, coords: NDArray[np.int64]) -> NDArray[np.int64]:
+        """(N,) cell of voxels (N, 3) inside the box."""
+        c0, c1, c2 = (coords[:, k] - self.lo[k] for k in range(3))
+        lin: NDArray[np.int64] = (c0 * self.dims[1] + c1) * self.dims[2] + c2
+        return lin
+
+    def offset(self, off: NDArray[np.int64]) -> int:
+        """The cell step of a voxel step ``off`` (3,)."""
+        return int((off[0] * self.dims[1] + off[1]) * self.dims[2] + off[2])
+
+    def find(self, coords: NDArray[np.int64]) -> NDArray[np.intp]:
+        """(N,) voxel index of voxels (N, 3) anywhere, -1 where empty."""
+        c = [np.clip(coords[:, k] - self.lo[k], 0, self.dims[k] - 1) for k in range(3)]
+        lin = (c[0] * self.dims[1] + c[1]) * self.dims[2] + c[2]
+        found: NDArray[np.intp] = np.take(self.table, lin).astype(np.intp)
+        return found
 
 
 _DENSE_CELLS_MAX = 48_000_000
@@ -185,8 +249,14 @@ def pooled_moments(
     cnt = np.zeros(len(vmap))
     s1 = np.zeros((len(vmap), 3))
     s2 = np.zeros((len(vmap), 3, 3))
+    dense = vmap.dense_index()
+    own = dense.linear(vmap.coords) if dense is not None else None
     for off in _NEIGHBOURS:
-        idx = vmap.lookup(pack_keys(vmap.coords + off))
+        if dense is not None and own is not None:
+            # Every neighbour of an occupied voxel lies in the dense box: one gather.
+            idx = np.take(dense.table, own + dense.offset(off)).astype(np.intp)
+        else:
+            idx = vmap.lookup(pack_keys(vmap.coords + off))
         rows = np.flatnonzero(idx >= 0)  # voxels with this neighbour; rows, not a mask: faster
         j = idx[rows]
         cnt[rows] += n[j]

@@ -6,6 +6,17 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import gaussian_filter1d
 
+LINE_SPACING_POINTS = 600_000
+"""Points of a scan :func:`estimate_line_spacing` looks at."""
+
+
+def line_spacing_sample(n: int) -> NDArray[np.int64] | None:
+    """The rows of a scan of n points that :func:`estimate_line_spacing` looks at (None: all):
+    its estimate of ``points[sample]`` is its estimate of ``points``."""
+    if n <= LINE_SPACING_POINTS:
+        return None
+    return np.random.default_rng(7).integers(0, n, LINE_SPACING_POINTS)
+
 
 def estimate_line_spacing(points: NDArray[np.float64]) -> float:
     """Typical distance between scan lines along x (metres), from the points alone.
@@ -16,8 +27,9 @@ def estimate_line_spacing(points: NDArray[np.float64]) -> float:
     rotation blurs the teeth but leaves their period.)
     """
     pts = np.asarray(points, dtype=np.float64)
-    if len(pts) > 600_000:
-        pts = np.take(pts, np.random.default_rng(7).integers(0, len(pts), 600_000), axis=0)
+    sample = line_spacing_sample(len(pts))
+    if sample is not None:
+        pts = np.take(pts, sample, axis=0)
     # One 40 degree sector about the cross-section's middle: a line sweeps it in a ninth of a
     # rotation, so its points there share nearly one x even on a 360 degree scanner.
     c = np.median(pts[:, 1:], axis=0)

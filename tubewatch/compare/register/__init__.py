@@ -27,14 +27,16 @@ from tubewatch.compare.register.along_track import (
     AlongTrackParams,
     ReferenceFixtures,
     background_cells,
-    fit_along_track,
+    comparison_structure,
+    fit_shifts,
     on_background,
     reference_fixtures,
+    shifts_of_structure,
 )
 from tubewatch.compare.register.global_init import fpfh_ransac
 from tubewatch.compare.register.icp import apply_transform, residual_rms, robust_icp
 from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes
-from tubewatch.scan.lines import estimate_line_spacing
+from tubewatch.scan.lines import estimate_line_spacing, line_spacing_sample
 from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
 
 __all__ = [
@@ -348,14 +350,19 @@ class _AlongTrackContext:
     def step(self, T: NDArray[np.float64]) -> tuple[NDArray[np.float64], AlongTrackFit]:
         """T with x, scale and shears fixed from the fixtures; where they cannot fix x, with
         the encoder's x (ICP's x is no evidence either)."""
-        moved = apply_transform(T, self.cmp)
-        fit = fit_along_track(
-            self.ref,
-            moved,
+        # fit_along_track(ref, apply_transform(T, cmp), ...) without moving every point: only
+        # the samples it looks at (the same points, the same fit).
+        sample = line_spacing_sample(len(self.cmp))
+        for_spacing = self.cmp if sample is None else np.take(self.cmp, sample, axis=0)
+        fit = fit_shifts(
+            shifts_of_structure(
+                self.fixtures,
+                comparison_structure(self.cmp, self.fixtures, self.params, T),
+                self.params,
+                self.reference_line_spacing_m,
+                estimate_line_spacing(apply_transform(T, for_spacing)),
+            ),
             self.params,
-            reference_line_spacing_m=self.reference_line_spacing_m,
-            comparison_line_spacing_m=estimate_line_spacing(moved),
-            prepared=self.fixtures,
         )
         if fit.fixed:
             return fit.matrix() @ T, fit

@@ -25,6 +25,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 
+from tubewatch.compare.register.icp import _CHUNK, apply_transform
+
 TERMS = ("offset", "scale", "shear_y", "shear_z")
 
 
@@ -136,11 +138,41 @@ class AlongTrackFit:
         return self.bound_sigmas * self.sigma_x_at(points)
 
 
-def _cell_keys(points: NDArray[np.float64], cell_m: float) -> NDArray[np.int64]:
+def _cell_yz(points: NDArray[np.float64], cell_m: float) -> tuple[NDArray[np.int64], ...]:
+    """(N,) y and (N,) z cross-section cell indices of points (N, 3), offset by 2**20."""
     # Column by column: no strided (N, 2) temporaries, the same values.
     y = np.floor(points[:, 1] / cell_m).astype(np.int64) + (1 << 20)
     z = np.floor(points[:, 2] / cell_m).astype(np.int64) + (1 << 20)
+    return y, z
+
+
+def _cell_keys(points: NDArray[np.float64], cell_m: float) -> NDArray[np.int64]:
+    y, z = _cell_yz(points, cell_m)
     return (y << 21) | z
+
+
+_STRUCTURE_SAMPLE = 1_500_000
+"""Points of each scan sampled for its structure off the background."""
+_DENSE_CELLS_MAX = 16_000_000
+"""Largest dense grid (cells, or cells by slabs) the cross-section helpers use instead of a sort."""
+
+
+def _in_cells(cells: NDArray[np.int64], keys: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """``np.isin(cells, keys)`` for cell keys (N,) and a few thousand keys (K,): a dense table
+    over the keys' box in the cross-section, one gather per point instead of a sort of both."""
+    if len(keys) == 0 or len(cells) == 0:
+        return np.zeros(len(cells), dtype=bool)
+    ky, kz = keys >> 21, keys & ((1 << 21) - 1)
+    y0, z0 = int(ky.min()), int(kz.min())
+    ny, nz = int(ky.max()) - y0 + 1, int(kz.max()) - z0 + 1
+    if ny * nz > _DENSE_CELLS_MAX:
+        return np.asarray(np.isin(cells, keys))
+    # One row and column of margin, which stays False: cells off the box are clipped onto it.
+    table = np.zeros((ny + 2) * (nz + 2), dtype=bool)
+    table[(ky - y0 + 1) * (nz + 2) + (kz - z0 + 1)] = True
+    cy = np.clip((cells >> 21) - (y0 - 1), 0, ny + 1)
+    cz = np.clip((cells & ((1 << 21) - 1)) - (z0 - 1), 0, nz + 1)
+    return np.asarray(np.take(table, cy * (nz + 2) + cz))
 
 
 def background_cells(ref: NDArray[np.float64], params: AlongTrackParams) -> NDArray[np.int64]:
@@ -148,11 +180,23 @@ def background_cells(ref: NDArray[np.float64], params: AlongTrackParams) -> NDAr
     and what runs along it (walls, floor, trays, pipes). Their surfaces look the same at any
     x, so aligning them does not depend on x."""
     ref = _subsample(ref, 1_200_000, 1)
-    cells = _cell_keys(ref, params.cell_m)
+    y, z = _cell_yz(ref, params.cell_m)
     slab = np.floor((ref[:, 0] - ref[:, 0].min()) / 0.25).astype(np.int64)
-    pairs = np.unique(cells * 100_000 + slab)
-    ucells, per_cell = np.unique(pairs // 100_000, return_counts=True)
-    return np.asarray(ucells[per_cell >= params.background_share * (slab.max() + 1)])
+    n_slabs = int(slab.max()) + 1
+    need = params.background_share * n_slabs
+    y0, z0 = int(y.min()), int(z.min())
+    ny, nz = int(y.max()) - y0 + 1, int(z.max()) - z0 + 1
+    if ny * nz * n_slabs > _DENSE_CELLS_MAX:
+        cells = (y << 21) | z
+        pairs = np.unique(cells * 100_000 + slab)
+        ucells, per_cell = np.unique(pairs // 100_000, return_counts=True)
+        return np.asarray(ucells[per_cell >= need])
+    # Which slabs each cell is seen in, on a dense grid (cells in key order: y, then z).
+    seen = np.zeros((ny * nz, n_slabs), dtype=bool)
+    seen[(y - y0) * nz + (z - z0), slab] = True
+    per_cell = seen.sum(axis=1)
+    lin = np.flatnonzero((per_cell > 0) & (per_cell >= need))
+    return ((lin // nz + y0) << 21) | (lin % nz + z0)
 
 
 def structure_mask(
@@ -162,32 +206,93 @@ def structure_mask(
     ``min_cell_points`` of them in their cell within 5 cm along x. The tail of a wall's noise
     reaches cells beside the wall a point at a time; a fixture's face fills its cells."""
     cells = _cell_keys(points, params.cell_m)
-    idx = np.flatnonzero(~np.isin(cells, background))
+    idx = np.flatnonzero(~_in_cells(cells, background))
     out = np.zeros(len(points), dtype=bool)
-    if len(idx) == 0:
-        return out
-    _, rank = np.unique(cells[idx], return_inverse=True)
+    out[idx[_dense_in_cells(points[idx, 0], cells[idx], params)]] = True
+    return out
+
+
+def _dense_in_cells(
+    x: NDArray[np.float64], cells: NDArray[np.int64], params: AlongTrackParams
+) -> NDArray[np.intp]:
+    """Positions (unordered) among points at x (K,) in cells (K,) that have at least
+    ``min_cell_points`` of them in their cell within 5 cm along x."""
+    if len(x) == 0:
+        return np.zeros(0, dtype=np.intp)
+    _, rank = np.unique(cells, return_inverse=True)
     # One sorted line: cells 10 km apart along it, x within each.
-    key = rank * 1e4 + (points[idx, 0] - points[idx, 0].min())
+    key = rank * 1e4 + (x - x.min())
     order = np.argsort(key)
     ks = key[order]
     count = np.searchsorted(ks, ks + 0.05, side="right") - np.searchsorted(ks, ks - 0.05)
-    out[idx[order[count >= params.min_cell_points]]] = True
-    return out
+    return np.asarray(order[count >= params.min_cell_points])
 
 
 def on_background(
     points: NDArray[np.float64], background: NDArray[np.int64], params: AlongTrackParams
 ) -> NDArray[np.bool_]:
     """(N,) whether points (N, 3) lie in the background's cross-section cells."""
-    return np.asarray(np.isin(_cell_keys(points, params.cell_m), background))
+    return _in_cells(_cell_keys(points, params.cell_m), background)
+
+
+def _sample_index(n: int, n_max: int, seed: int) -> NDArray[np.int64] | None:
+    """The rows :func:`_subsample` draws from n (None: all of them, in order)."""
+    if n <= n_max:
+        return None
+    return np.random.default_rng(seed).integers(0, n, n_max)
 
 
 def _subsample(points: NDArray[np.float64], n_max: int, seed: int) -> NDArray[np.float64]:
-    if len(points) <= n_max:
-        return points
+    idx = _sample_index(len(points), n_max, seed)
     # np.take: the same rows as points[idx], gathered several times faster.
-    return np.take(points, np.random.default_rng(seed).integers(0, len(points), n_max), axis=0)
+    return points if idx is None else np.take(points, idx, axis=0)
+
+
+def structure_points(
+    points: NDArray[np.float64],
+    background: NDArray[np.int64],
+    params: AlongTrackParams,
+    n_max: int,
+    seed: int,
+    T: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
+    """``S[structure_mask(S, background, params)]`` of ``S = _subsample(apply_transform(T,
+    points), n_max, seed)`` (T None: no transform), without forming S.
+
+    Nearly every point lies on the background (99 % of a corridor), so only the cross-section
+    columns of the transform are computed for all points, and the rest, sample and all, for
+    the few off it. Row by row the arithmetic is the transform's, so the points are the same.
+    """
+    if T is None:
+        y, z = _cell_yz(points, params.cell_m)
+    else:
+        y, z = _cell_yz_moved(points, T, params.cell_m)
+    cells = (y << 21) | z
+    off = ~_in_cells(cells, background)
+    sample = _sample_index(len(points), n_max, seed)
+    # The off-background positions of the sample, in its order, and the rows they hold.
+    pos = np.flatnonzero(off if sample is None else np.take(off, sample))
+    rows = pos if sample is None else np.take(sample, pos)
+    moved = np.take(points, rows, axis=0)
+    if T is not None:
+        moved = apply_transform(T, moved)
+    return moved[np.sort(_dense_in_cells(moved[:, 0], np.take(cells, rows), params))]
+
+
+def _cell_yz_moved(
+    points: NDArray[np.float64], T: NDArray[np.float64], cell_m: float
+) -> tuple[NDArray[np.int64], ...]:
+    """:func:`_cell_yz` of ``apply_transform(T, points)``, from its y and z columns alone (the
+    same arithmetic, in the same blocks of rows)."""
+    y = np.empty(len(points), dtype=np.int64)
+    z = np.empty(len(points), dtype=np.int64)
+    for start in range(0, len(points), _CHUNK):
+        block = points[start : start + _CHUNK]
+        bx, by, bz = block[:, 0], block[:, 1], block[:, 2]
+        for i, out in ((1, y), (2, z)):
+            moved = T[i, 0] * bx + T[i, 1] * by + T[i, 2] * bz + T[i, 3]
+            out[start : start + _CHUNK] = np.floor(moved / cell_m).astype(np.int64) + (1 << 20)
+    return y, z
 
 
 def _line_positions(x: NDArray[np.float64], spacing_m: float) -> NDArray[np.float64]:
@@ -271,9 +376,11 @@ def reference_fixtures(
     from scipy import ndimage
 
     s_r = reference_line_spacing_m
-    ref = _subsample(ref, 1_500_000, 1)
-    background = background_cells(ref, params)
-    R = ref[structure_mask(ref, background, params)]
+    # The background of a 1.5 M-point sample of the reference (a sample of that, in fact),
+    # and the sample's structure off it.
+    sample = _sample_index(len(ref), _STRUCTURE_SAMPLE, 1)
+    background = background_cells(ref if sample is None else np.take(ref, sample, axis=0), params)
+    R = structure_points(ref, background, params, _STRUCTURE_SAMPLE, 1)
     if len(R) < 12:
         empty = np.zeros(0, np.intp)
         return ReferenceFixtures(background, R, 0, R, np.zeros((0, 2), np.int64), empty, empty)
@@ -312,9 +419,31 @@ def measure_shifts(
     with these params and spacing, when the caller has it."""
     s_r, s_c = reference_line_spacing_m, comparison_line_spacing_m
     fx = prepared if prepared is not None else reference_fixtures(ref, params, s_r)
-    cmp = _subsample(cmp_in_ref, 1_500_000, 2)
+    C = comparison_structure(cmp_in_ref, fx, params)
+    return shifts_of_structure(fx, C, params, s_r, s_c)
+
+
+def comparison_structure(
+    cmp: NDArray[np.float64],
+    fixtures: ReferenceFixtures,
+    params: AlongTrackParams,
+    T: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
+    """(K, 3) the comparison's dense structure off the reference's background, from a sample
+    of ``apply_transform(T, cmp)`` (T None: cmp as it is), in the reference frame."""
+    return structure_points(cmp, fixtures.background, params, _STRUCTURE_SAMPLE, 2, T)
+
+
+def shifts_of_structure(
+    fx: ReferenceFixtures,
+    C: NDArray[np.float64],
+    params: AlongTrackParams,
+    s_r: float,
+    s_c: float,
+) -> list[Measurement]:
+    """:func:`measure_shifts` from the comparison's structure C (K, 3)
+    (:func:`comparison_structure`) and both line spacings."""
     R, n = fx.R, fx.n
-    C = cmp[structure_mask(cmp, fx.background, params)]
     if len(R) < 12 or len(C) < 12:
         return []
     cell = params.cell_m

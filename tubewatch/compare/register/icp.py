@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from tubewatch.compare.voxel import Planes, VoxelMap, pack_keys, voxel_coords
+from tubewatch.compare.voxel import Planes, VoxelMap, voxel_coords
 from tubewatch.scan.types import ProgressFn
 
 if TYPE_CHECKING:
@@ -117,7 +117,7 @@ def robust_icp(
             q_all, n_all = target, normals
         else:
             moved = apply_transform(T, source)
-            vox = vmap.lookup(pack_keys(voxel_coords(moved, vmap.size_m)))
+            vox = vmap.lookup_coords(voxel_coords(moved, vmap.size_m))
             ok = vox >= 0
             ok[ok] = well[vox[ok]]
             idx = np.where(ok, vox, 0)
