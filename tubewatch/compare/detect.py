@@ -206,9 +206,18 @@ def _deviation_to_planes(
         hit = np.isfinite(dist)
         vox_plane[rest[hit]] = usable[nearest[hit]]
         found[rest[hit]] = True
-    per_point_plane = np.take(vox_plane, own.point_voxel)
-    # np.take: the rows fancy indexing gives, gathered several times faster.
-    n = np.take(planes.normals, per_point_plane, axis=0)
-    mu = np.take(planes.centres, per_point_plane, axis=0)
-    d = np.einsum("ij,ij->i", n, points - mu)
-    return np.where(found[own.point_voxel], d, np.nan).astype(np.float32)
+    out = np.empty(len(points), dtype=np.float32)
+    # In blocks of rows, so that the gathered planes stay in cache (the same arithmetic row by
+    # row); np.take: the rows fancy indexing gives, gathered several times faster.
+    for start in range(0, len(points), _BLOCK):
+        block = slice(start, start + _BLOCK)
+        voxel = own.point_voxel[block]
+        per_point_plane = np.take(vox_plane, voxel)
+        n = np.take(planes.normals, per_point_plane, axis=0)
+        mu = np.take(planes.centres, per_point_plane, axis=0)
+        d = np.einsum("ij,ij->i", n, points[block] - mu)
+        out[block] = np.where(np.take(found, voxel), d, np.nan)
+    return out
+
+
+_BLOCK = 1 << 16

@@ -9,6 +9,7 @@ per-point Python.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -245,26 +246,36 @@ def pooled_moments(
     if vmap.covariances is None:
         raise ValueError("pooled_moments needs a voxel map built with covariances")
     n = vmap.counts.astype(np.float64)
-    second = vmap.covariances + vmap.means[:, :, None] * vmap.means[:, None, :]
-    cnt = np.zeros(len(vmap))
-    s1 = np.zeros((len(vmap), 3))
-    s2 = np.zeros((len(vmap), 3, 3))
+    m, c = vmap.means, vmap.covariances
+    # Per voxel and once, the sums each neighbour adds: its count, count times mean and count
+    # times second moments (the upper triangle: the moments are symmetric exactly). A last
+    # row of zeros stands for an empty neighbour, so every voxel adds a row for every offset
+    # (adding 0.0 leaves the sums as they were) and no subset is gathered and scattered.
+    sums = np.zeros((len(vmap) + 1, 10))
+    sums[:-1, 0] = n
+    sums[:-1, 1:4] = n[:, None] * m
+    for k, (i, j) in enumerate(_UPPER):
+        sums[:-1, 4 + k] = n * (c[:, i, j] + m[:, i] * m[:, j])
+    acc = np.zeros((len(vmap), 10))
     dense = vmap.dense_index()
     own = dense.linear(vmap.coords) if dense is not None else None
     for off in _NEIGHBOURS:
+        idx: NDArray[np.signedinteger[Any]]
         if dense is not None and own is not None:
             # Every neighbour of an occupied voxel lies in the dense box: one gather.
-            idx = np.take(dense.table, own + dense.offset(off)).astype(np.intp)
+            idx = np.take(dense.table, own + dense.offset(off))
         else:
             idx = vmap.lookup(pack_keys(vmap.coords + off))
-        rows = np.flatnonzero(idx >= 0)  # voxels with this neighbour; rows, not a mask: faster
-        j = idx[rows]
-        cnt[rows] += n[j]
-        s1[rows] += n[j, None] * np.take(vmap.means, j, axis=0)
-        s2[rows] += n[j, None, None] * np.take(second, j, axis=0)
-    mean = s1 / cnt[:, None]
-    cov = s2 / cnt[:, None, None] - mean[:, :, None] * mean[:, None, :]
+        acc += np.take(sums, idx, axis=0)  # index -1: the row of zeros
+    cnt = acc[:, 0]
+    mean = acc[:, 1:4] / cnt[:, None]
+    cov = np.empty((len(vmap), 3, 3))
+    for k, (i, j) in enumerate(_UPPER):
+        cov[:, i, j] = cov[:, j, i] = acc[:, 4 + k] / cnt - mean[:, i] * mean[:, j]
     return cnt, mean, cov
+
+
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 def fit_planes(vmap: VoxelMap, min_points: int = 5, *, pooled: bool = True) -> Planes:

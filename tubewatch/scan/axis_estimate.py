@@ -186,7 +186,9 @@ def estimate_axis(points: NDArray[np.floating], *, seed: int = 0) -> AxisEstimat
     if len(pts) < 1000:
         return AxisEstimate((0.0, 0.0), FAILED_SIGMA_M, np.inf, 0.0, "failed", 0)
     yz = pts[:, 1:]
-    lo, hi = yz.min(axis=0), yz.max(axis=0)
+    # Column by column: a reduction over axis 0 of the strided (N, 2) view is ten times slower.
+    lo = np.array([yz[:, 0].min(), yz[:, 1].min()])
+    hi = np.array([yz[:, 0].max(), yz[:, 1].max()])
     a, b = _pairs_in_order(yz, 3000, seed)
     c = _grid(lambda k: _grid_costs(a, b, k), lo, hi, 17, 3)
     a, b = _pairs_in_order(yz, 20000, seed + 1)
