@@ -109,13 +109,20 @@ def build_range_image(
     flat = ix * n_a + ia
     size = n_x * n_a
     counts = np.bincount(flat, minlength=size).reshape(n_x, n_a)
-    sums = np.bincount(flat, weights=rng, minlength=size).reshape(n_x, n_a)
-    xs = np.bincount(flat, weights=x, minlength=size).reshape(n_x, n_a)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(counts > 0, sums / counts, np.nan).astype(np.float32)
-        mean_x = np.where(counts > 0, xs / counts, np.nan).astype(np.float32)
-    rows = np.arange(n_x, dtype=np.int32)[:, None]
     has = counts > 0
+    empty = ~has
+
+    def mean_of(weights: NDArray[np.floating]) -> NDArray[np.float32]:
+        """Per cell mean of ``weights``, NaN where empty: the sums divided in place (the image
+        is millions of cells: every full-size temporary costs as much as the arithmetic)."""
+        sums = np.bincount(flat, weights=weights, minlength=size).reshape(n_x, n_a)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            np.divide(sums, counts, out=sums)
+        np.copyto(sums, np.nan, where=empty)
+        return sums.astype(np.float32)
+
+    mean, mean_x = mean_of(rng), mean_of(x)
+    rows = np.arange(n_x, dtype=np.int32)[:, None]
     # Running max / min along x, a row at a time: np.maximum.accumulate along axis 0 walks
     # the image column by column, five times slower; the values are the same.
     prev_x = np.where(has, rows, np.int32(-1))

@@ -150,16 +150,27 @@ def _group(coords: list[NDArray[np.int64]]) -> tuple[NDArray[np.int64], NDArray[
     lookup table replaces sorting: two passes over the points and no O(N log N) step.
     """
     lo = np.array([col.min() for col in coords])
-    c = [col - lo[k] for k, col in enumerate(coords)]
-    dims = np.array([ck.max() for ck in c]) + 1
+    dims = np.array([col.max() for col in coords]) - lo + 1
     n_cells = int(np.prod(dims.astype(np.float64)))
     if n_cells <= _DENSE_CELLS_MAX:
-        lin = (c[0] * dims[1] + c[1]) * dims[2] + c[2]
-        occupied = np.flatnonzero(np.bincount(lin, minlength=n_cells))
-        lut = np.full(n_cells, -1, dtype=np.intp)
+        # lin = ((c0 - lo0) * d1 + (c1 - lo1)) * d2 + (c2 - lo2), in place in one array
+        # (integers: the same values in any order of operations).
+        lin = coords[0] - lo[0]
+        lin *= dims[1]
+        lin += coords[1]
+        lin -= lo[1]
+        lin *= dims[2]
+        lin += coords[2]
+        lin -= lo[2]
+        # Marks, not counts: a bool per cell instead of an int64 (the box has millions).
+        seen = np.zeros(n_cells, dtype=bool)
+        seen[lin] = True
+        occupied = np.flatnonzero(seen)
+        # Only occupied cells are ever read back: the table needs no filling.
+        lut = np.empty(n_cells, dtype=np.intp)
         lut[occupied] = np.arange(len(occupied))
         vox = np.stack(np.unravel_index(occupied, tuple(int(d) for d in dims)), axis=1) + lo
-        return vox.astype(np.int64), lut[lin]
+        return vox.astype(np.int64), np.take(lut, lin)
     keys = pack_keys(np.stack(coords, axis=1))
     ukeys, inverse = np.unique(keys, return_inverse=True)
     return unpack_keys(ukeys), inverse.astype(np.intp)
@@ -193,7 +204,8 @@ def build_voxel_map(
     n_vox = len(vox)
     counts = np.bincount(point_voxel, minlength=n_vox).astype(np.int64)
     # Statistics relative to each voxel's corner keep float64 sums exact enough far from 0.
-    q = [pts[:, k].astype(np.float64) - coords[k] * size[k] for k in range(3)]
+    # (A float32 column is promoted exactly: the same differences as of its float64 copy.)
+    q = [pts[:, k] - coords[k] * size[k] for k in range(3)]
     sums = np.stack([np.bincount(point_voxel, weights=q[k], minlength=n_vox) for k in range(3)], 1)
     n = counts[:, None].astype(np.float64)
     local_mean = sums / n
