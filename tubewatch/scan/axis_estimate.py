@@ -226,9 +226,13 @@ def _window_scatter(
     rolls moves its axis, and then the scatter shows it."""
     k = 6
     found = []
-    for i, idx in enumerate(np.array_split(np.arange(len(pts)), k)):
+    # The windows of np.array_split(points, k): the first len % k one point longer.
+    each, extra = divmod(len(pts), k)
+    bounds = [i * each + min(i, extra) for i in range(k + 1)]
+    for i in range(k):
         if method == "firing-order":
-            a, b = _pairs_in_order(pts[idx, 1:], 4000, seed + i)
+            # A view of the window, not a copy of it.
+            a, b = _pairs_in_order(pts[bounds[i] : bounds[i + 1], 1:], 4000, seed + i)
         else:
             part = slices[i::k]
             a, b = _pairs_sorted(part, c)

@@ -32,7 +32,8 @@ def estimate_line_spacing(points: NDArray[np.float64]) -> float:
         pts = np.take(pts, sample, axis=0)
     # One 40 degree sector about the cross-section's middle: a line sweeps it in a ninth of a
     # rotation, so its points there share nearly one x even on a 360 degree scanner.
-    c = np.median(pts[:, 1:], axis=0)
+    # Column by column: the same medians, without a strided (N, 2) copy.
+    c = np.array([np.median(pts[:, 1]), np.median(pts[:, 2])])
     ang = np.degrees(np.arctan2(pts[:, 2] - c[1], pts[:, 1] - c[0]))
     sector = (np.floor((ang + 180.0) / 40.0).astype(np.int64)) % 9
     best = int(np.argmax(np.bincount(sector, minlength=9)))
