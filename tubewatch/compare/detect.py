@@ -24,6 +24,7 @@ missing or moved out.
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -166,12 +167,18 @@ def detect_changes(
         float(min(ref[:, 0].min(), cmp[:, 0].min())) - 0.05,
         float(max(ref[:, 0].max(), cmp[:, 0].max())) + 0.05,
     )
-    appeared = detect_direction(
-        comparison, reference, x_range, registration_error_m, params, x_bound
-    )
-    missing = detect_direction(
-        reference, comparison, x_range, registration_error_m, params, x_bound
-    )
+    # The two directions side by side: neither writes what the other reads (each builds its
+    # own patches, and the other scan's range image in that scan's own cache), and numpy
+    # releases the GIL in their large kernels, so on two cores they take the time of one;
+    # each computes exactly what it computes alone.
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        missing_later = pool.submit(
+            detect_direction, reference, comparison, x_range, registration_error_m, params, x_bound
+        )
+        appeared = detect_direction(
+            comparison, reference, x_range, registration_error_m, params, x_bound
+        )
+        missing = missing_later.result()
     return ChangeResult(
         comparison=appeared,
         reference=missing,

@@ -8,6 +8,7 @@ parameters with the result so it can be reproduced.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any, TypedDict
 
@@ -165,6 +166,34 @@ def compare(
     result. Each scan's scanner geometry is the one given, else its cloud's viewpoint, else
     estimated from its points. ``T_init`` overrides the encoder's prior (4, 4).
     """
+    with ThreadPoolExecutor(max_workers=1) as side:
+        return _compare(
+            reference,
+            comparison,
+            params,
+            reference_geometry,
+            comparison_geometry,
+            T_init,
+            on_progress,
+            side,
+        )
+
+
+def _compare(
+    reference: PointCloud,
+    comparison: PointCloud,
+    params: PipelineParams,
+    reference_geometry: ScannerGeometry | None,
+    comparison_geometry: ScannerGeometry | None,
+    T_init: NDArray[np.float64] | None,
+    on_progress: ProgressFn,
+    side: ThreadPoolExecutor,
+) -> ComparisonResult:
+    """:func:`compare`, with a second thread ``side`` for work that needs nothing of the steps
+    beside it: the comparison's axis while the reference's is estimated, the tube's profile
+    while the scans are registered and compared. numpy releases the GIL in its large kernels,
+    so on two cores such work costs little time; each piece computes exactly what it computes
+    alone. ``timings_s["tube"]`` is the profile's own time, alongside the other steps."""
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     ref_cloud = reference.finite()
@@ -174,10 +203,20 @@ def compare(
 
     # 0. Each scanner's axis: as given, else the file's viewpoint, else estimated.
     t = time.perf_counter()
+    cmp_geom_later = side.submit(_geometry_of, comparison_geometry, cmp_cloud)
     ref_geom = _geometry_of(reference_geometry, ref_cloud)
-    cmp_geom = _geometry_of(comparison_geometry, cmp_cloud)
+    cmp_geom = cmp_geom_later.result()
     timings["geometry"] = time.perf_counter() - t
     on_progress(0.02, "register")
+
+    # 5 (early). The tube itself from the reference alone: centreline, gradient, diameter,
+    # ovality; the envelope's clearance joins it at the end.
+    def tube_profile() -> tuple[TubeProfile, float]:
+        t_tube = time.perf_counter()
+        out = analyse_tube(ref, params.tube, chainage_origin_m=float(reference.origin[0]))
+        return out, time.perf_counter() - t_tube
+
+    profile_later = side.submit(tube_profile)
 
     # 1. The reference as the stages see it: its plane map serves registration and detection.
     t = time.perf_counter()
@@ -255,17 +294,17 @@ def compare(
     )
     timings["objects"] = time.perf_counter() - t
 
-    # 5. The tube itself: centreline, gradient, diameter, ovality, envelope clearance.
+    # 5. The tube itself (analysed alongside the steps above), and the envelope's clearance.
     on_progress(0.9, "tube")
-    t = time.perf_counter()
-    profile = analyse_tube(ref, params.tube, chainage_origin_m=float(reference.origin[0]))
+    profile, timings["tube"] = profile_later.result()
     if params.tube.envelope is not None and env_mask is not None:
+        t = time.perf_counter()
         profile = replace(
             profile,
             envelope_points=int(env_mask.sum()),
             min_clearance_m=min_clearance(cmp_aligned, params.tube.envelope),
         )
-    timings["tube"] = time.perf_counter() - t
+        timings["tube"] += time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
     on_progress(1.0, "done")
     return ComparisonResult(
