@@ -191,7 +191,7 @@ def _compare(
 ) -> ComparisonResult:
     """:func:`compare`, with a second thread ``side`` for work that needs nothing of the steps
     beside it: the comparison's axis while the reference's is estimated, the tube's profile
-    while the scans are registered and compared. numpy releases the GIL in its large kernels,
+    while the scans are compared. numpy releases the GIL in its large kernels,
     so on two cores such work costs little time; each piece computes exactly what it computes
     alone. ``timings_s["tube"]`` is the profile's own time, alongside the other steps."""
     timings: dict[str, float] = {}
@@ -208,15 +208,6 @@ def _compare(
     cmp_geom = cmp_geom_later.result()
     timings["geometry"] = time.perf_counter() - t
     on_progress(0.02, "register")
-
-    # 5 (early). The tube itself from the reference alone: centreline, gradient, diameter,
-    # ovality; the envelope's clearance joins it at the end.
-    def tube_profile() -> tuple[TubeProfile, float]:
-        t_tube = time.perf_counter()
-        out = analyse_tube(ref, params.tube, chainage_origin_m=float(reference.origin[0]))
-        return out, time.perf_counter() - t_tube
-
-    profile_later = side.submit(tube_profile)
 
     # 1. The reference as the stages see it: its plane map serves registration and detection.
     t = time.perf_counter()
@@ -247,6 +238,16 @@ def _compare(
     # along x a change must hold over registration's bound there.
     on_progress(0.45, "detect")
     t = time.perf_counter()
+
+    # 5 (early). The tube itself from the reference alone, beside detection (not beside
+    # registration, whose KD-tree queries take both cores): centreline, gradient, diameter,
+    # ovality; the envelope's clearance joins it at the end.
+    def tube_profile() -> tuple[TubeProfile, float]:
+        t_tube = time.perf_counter()
+        out = analyse_tube(ref, params.tube, chainage_origin_m=float(reference.origin[0]))
+        return out, time.perf_counter() - t_tube
+
+    profile_later = side.submit(tube_profile)
     changes = detect_changes(
         ref_model, cmp_model, det, registration_error_m=_reg_error(reg), x_bound=reg.x_bound_at
     )
