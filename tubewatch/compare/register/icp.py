@@ -100,6 +100,7 @@ def robust_icp(
     converged = False
     degenerate: tuple[str, ...] = ()
     evals = np.zeros(n_params)
+    last: tuple[NDArray[np.float64], float] | None = None
     it = 0
     for it in range(1, params.max_iterations + 1):
         frac = min(1.0, (it - 1) / max(1, params.max_iterations // 2))
@@ -130,14 +131,13 @@ def robust_icp(
         n = np.take(n_all, pick, axis=0)
         r = np.einsum("ij,ij->i", n, p - q)
         w = 1.0 / (1.0 + (r / scale_k) ** 2) ** 2
-        cols = [np.cross(p, n), n]
-        if n_params == 7:
-            cols.append((n[:, 0] * p[:, 0])[:, None])
-        J = np.hstack(cols) * D
+        J = _jacobian(p, n, D)
         Jw = J * w[:, None]
         H = Jw.T @ J
         g = Jw.T @ r
-        delta, evals, degenerate = _solve_with_degeneracy(H, g, float(w.sum()), params)
+        wsum = float(w.sum())
+        delta, degenerate = _solve_with_degeneracy(H, g, wsum, params)
+        last = (H, wsum)
         delta = delta * D
         dR = _rotation(delta[:3])
         step = np.eye(4)
@@ -156,7 +156,28 @@ def robust_icp(
         ):
             converged = True
             break
+    if last is not None:
+        # What the data says about each parameter, at the last step taken.
+        evals = np.array([_axis_information(last[0], i, last[1]) for i in range(n_params)])
     return _IcpOutcome(T, converged, it, degenerate, evals)
+
+
+def _jacobian(
+    p: NDArray[np.float64], n: NDArray[np.float64], D: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """(K, 6 or 7) rows [p x n, n, (n_x p_x)] scaled by D (6 or 7,), written column by column
+    into one array: the products np.cross and np.hstack form, without their temporaries."""
+    J = np.empty((len(p), len(D)))
+    p0, p1, p2 = p[:, 0], p[:, 1], p[:, 2]
+    n0, n1, n2 = n[:, 0], n[:, 1], n[:, 2]
+    J[:, 0] = (p1 * n2 - p2 * n1) * D[0]
+    J[:, 1] = (p2 * n0 - p0 * n2) * D[1]
+    J[:, 2] = (p0 * n1 - p1 * n0) * D[2]
+    for k, nk in enumerate((n0, n1, n2)):
+        J[:, 3 + k] = nk * D[3 + k]
+    if len(D) == 7:
+        J[:, 6] = (n0 * p0) * D[6]
+    return J
 
 
 def _axis_information(H: NDArray[np.float64], i: int, wsum: float) -> float:
@@ -174,7 +195,7 @@ def _axis_information(H: NDArray[np.float64], i: int, wsum: float) -> float:
 
 def _solve_with_degeneracy(
     H: NDArray[np.float64], g: NDArray[np.float64], wsum: float, params: RegistrationParams
-) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple[str, ...]]:
+) -> tuple[NDArray[np.float64], tuple[str, ...]]:
     """Gauss-Newton step -H^-1 g that leaves unconstrained directions where they are.
 
     The tube axis is tested first and on its own: x (and the along-track scale) is degenerate
@@ -197,8 +218,7 @@ def _solve_with_degeneracy(
     names = {PARAM_NAMES[i] for i in held}
     for j in np.flatnonzero(~good):
         names.add(PARAM_NAMES[free[int(np.argmax(np.abs(V[:, j])))]])
-    evals = np.array([_axis_information(H, i, wsum) for i in range(n)])
-    return delta, evals, tuple(sorted(names))
+    return delta, tuple(sorted(names))
 
 
 def residual_rms(
