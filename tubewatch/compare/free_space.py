@@ -160,20 +160,27 @@ def _bracket_test(
     qx = queries[:, 0]
     base = _base_bins(image, params)
     beyond, short_of = rng + tol_m, rng - tol_m  # the same sums in every pass, formed once
+    # The image's cells by flat index: np.take of (row * n_a + angle) reads what indexing
+    # with the two arrays reads, several times faster.
+    counts, mean_x = image.counts.ravel(), image.mean_x_m.ravel()
+    mean_range = image.mean_range_m.ravel()
+    prev_x, next_x = image.prev_x.ravel(), image.next_x.ravel()
+    row = ix * n_a
     for da in range(-int(wa.max()), int(wa.max()) + 1):
         use = np.abs(da) <= wa
         core = abs(da) <= base
         ja = (ia + da) % n_a
+        here = row + ja
         # A line in the query's own row is on whichever side its mean x says.
-        own = image.counts[ix, ja] > 0
-        own_x = image.mean_x_m[ix, ja]
-        left = np.where(own & (own_x <= qx), ix, image.prev_x[ix - 1, ja])
-        right = np.where(own & (own_x > qx), ix, image.next_x[ix + 1, ja])
+        own = np.take(counts, here) > 0
+        own_x = np.take(mean_x, here)
+        left = np.where(own & (own_x <= qx), ix, np.take(prev_x, here - n_a))
+        right = np.where(own & (own_x > qx), ix, np.take(next_x, here + n_a))
         for side, jx in enumerate((left, right)):
             valid = use & inside & (jx >= 0) & (jx < n_x) & (np.abs(jx - ix) <= gap)
-            jxc = np.clip(jx, 0, n_x - 1)
-            c = np.where(valid, image.counts[jxc, ja], 0).astype(np.float64)
-            m = image.mean_range_m[jxc, ja].astype(np.float64)
+            cell = np.clip(jx, 0, n_x - 1) * n_a + ja
+            c = np.where(valid, np.take(counts, cell), 0).astype(np.float64)
+            m = np.take(mean_range, cell).astype(np.float64)
             if not core:
                 # Beyond the base window, where only the axis's uncertainty reaches: any
                 # surface there may be the one this ray would have met.

@@ -347,13 +347,18 @@ class _AlongTrackContext:
         """The reference's fixtures, the same at every step."""
         return reference_fixtures(self.ref, self.params, self.reference_line_spacing_m)
 
+    @cached_property
+    def line_spacing_points(self) -> NDArray[np.float64]:
+        """The comparison's points :func:`estimate_line_spacing` looks at, gathered once."""
+        sample = line_spacing_sample(len(self.cmp))
+        return self.cmp if sample is None else np.take(self.cmp, sample, axis=0)
+
     def step(self, T: NDArray[np.float64]) -> tuple[NDArray[np.float64], AlongTrackFit]:
         """T with x, scale and shears fixed from the fixtures; where they cannot fix x, with
         the encoder's x (ICP's x is no evidence either)."""
         # fit_along_track(ref, apply_transform(T, cmp), ...) without moving every point: only
         # the samples it looks at (the same points, the same fit).
-        sample = line_spacing_sample(len(self.cmp))
-        for_spacing = self.cmp if sample is None else np.take(self.cmp, sample, axis=0)
+        for_spacing = self.line_spacing_points
         fit = fit_shifts(
             shifts_of_structure(
                 self.fixtures,
