@@ -24,7 +24,6 @@ missing or moved out.
 from __future__ import annotations
 
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -167,18 +166,15 @@ def detect_changes(
         float(min(ref[:, 0].min(), cmp[:, 0].min())) - 0.05,
         float(max(ref[:, 0].max(), cmp[:, 0].max())) + 0.05,
     )
-    # The two directions side by side: neither writes what the other reads (each builds its
-    # own patches, and the other scan's range image in that scan's own cache), and numpy
-    # releases the GIL in their large kernels, so on two cores they take the time of one;
-    # each computes exactly what it computes alone.
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        missing_later = pool.submit(
-            detect_direction, reference, comparison, x_range, registration_error_m, params, x_bound
-        )
-        appeared = detect_direction(
-            comparison, reference, x_range, registration_error_m, params, x_bound
-        )
-        missing = missing_later.result()
+    # One direction after the other: side by side in two threads they were a few per cent
+    # faster on a loaded two-core machine and held both directions' range images and patches
+    # at once (peak memory 0.15-0.35 GB higher on a 1.9 M-point pair).
+    appeared = detect_direction(
+        comparison, reference, x_range, registration_error_m, params, x_bound
+    )
+    missing = detect_direction(
+        reference, comparison, x_range, registration_error_m, params, x_bound
+    )
     return ChangeResult(
         comparison=appeared,
         reference=missing,
