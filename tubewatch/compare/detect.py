@@ -33,7 +33,7 @@ from scipy.spatial import cKDTree
 
 from tubewatch.compare.free_space import FreeSpaceParams, free_space_test, polar
 from tubewatch.compare.scan_model import ScanModel
-from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes, pack_keys, voxel_coords
+from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes, voxel_coords
 
 XBound = Callable[[NDArray[np.float64]], NDArray[np.float64]]
 """How far registration's x may be off (metres) at points (K, 3) of the reference frame."""
@@ -109,7 +109,7 @@ def tolerance(
         # before a ceiling) make B's evidence of free space unsure. A's own roughness is not
         # used: a new object is rough against what surrounds it.
         planes_b = fit_planes(b.planes, min_points=4)
-        vox = b.planes.lookup(pack_keys(voxel_coords(centroids, b.planes.size_m)))
+        vox = b.planes.lookup_coords(voxel_coords(centroids, b.planes.size_m))
         local = np.where(vox >= 0, planes_b.sigma_m[np.maximum(vox, 0)], sb)
         tol = tol + params.roughness_k * np.sqrt(np.maximum(local**2 - sb**2, 0.0))
     return np.asarray(tol)
@@ -166,6 +166,9 @@ def detect_changes(
         float(min(ref[:, 0].min(), cmp[:, 0].min())) - 0.05,
         float(max(ref[:, 0].max(), cmp[:, 0].max())) + 0.05,
     )
+    # One direction after the other: side by side in two threads they were a few per cent
+    # faster on a loaded two-core machine and held both directions' range images and patches
+    # at once (peak memory 0.15-0.35 GB higher on a 1.9 M-point pair).
     appeared = detect_direction(
         comparison, reference, x_range, registration_error_m, params, x_bound
     )
@@ -194,7 +197,7 @@ def _deviation_to_planes(
     usable = np.flatnonzero(planes.well_defined)
     if len(usable) == 0:
         return np.full(len(points), np.nan, np.float32)
-    here = other.lookup(pack_keys(voxel_coords(own.means, other.size_m)))
+    here = other.lookup_coords(voxel_coords(own.means, other.size_m))
     vox_plane = np.where(here >= 0, here, 0)
     found = (here >= 0) & planes.well_defined[vox_plane]
     rest = np.flatnonzero(~found)
@@ -206,9 +209,18 @@ def _deviation_to_planes(
         hit = np.isfinite(dist)
         vox_plane[rest[hit]] = usable[nearest[hit]]
         found[rest[hit]] = True
-    per_point_plane = np.take(vox_plane, own.point_voxel)
-    # np.take: the rows fancy indexing gives, gathered several times faster.
-    n = np.take(planes.normals, per_point_plane, axis=0)
-    mu = np.take(planes.centres, per_point_plane, axis=0)
-    d = np.einsum("ij,ij->i", n, points - mu)
-    return np.where(found[own.point_voxel], d, np.nan).astype(np.float32)
+    out = np.empty(len(points), dtype=np.float32)
+    # In blocks of rows, so that the gathered planes stay in cache (the same arithmetic row by
+    # row); np.take: the rows fancy indexing gives, gathered several times faster.
+    for start in range(0, len(points), _BLOCK):
+        block = slice(start, start + _BLOCK)
+        voxel = own.point_voxel[block]
+        per_point_plane = np.take(vox_plane, voxel)
+        n = np.take(planes.normals, per_point_plane, axis=0)
+        mu = np.take(planes.centres, per_point_plane, axis=0)
+        d = np.einsum("ij,ij->i", n, points[block] - mu)
+        out[block] = np.where(np.take(found, voxel), d, np.nan)
+    return out
+
+
+_BLOCK = 1 << 16

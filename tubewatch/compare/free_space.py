@@ -109,15 +109,28 @@ def build_range_image(
     flat = ix * n_a + ia
     size = n_x * n_a
     counts = np.bincount(flat, minlength=size).reshape(n_x, n_a)
-    sums = np.bincount(flat, weights=rng, minlength=size).reshape(n_x, n_a)
-    xs = np.bincount(flat, weights=x, minlength=size).reshape(n_x, n_a)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(counts > 0, sums / counts, np.nan).astype(np.float32)
-        mean_x = np.where(counts > 0, xs / counts, np.nan).astype(np.float32)
-    rows = np.arange(n_x, dtype=np.int32)[:, None]
     has = counts > 0
-    prev_x = np.maximum.accumulate(np.where(has, rows, -1), axis=0).astype(np.int32)
-    next_x = np.minimum.accumulate(np.where(has, rows, n_x)[::-1], axis=0)[::-1].astype(np.int32)
+    empty = ~has
+
+    def mean_of(weights: NDArray[np.floating]) -> NDArray[np.float32]:
+        """Per cell mean of ``weights``, NaN where empty: the sums divided in place (the image
+        is millions of cells: every full-size temporary costs as much as the arithmetic)."""
+        sums = np.bincount(flat, weights=weights, minlength=size).reshape(n_x, n_a)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            np.divide(sums, counts, out=sums)
+        np.copyto(sums, np.nan, where=empty)
+        return sums.astype(np.float32)
+
+    mean, mean_x = mean_of(rng), mean_of(x)
+    rows = np.arange(n_x, dtype=np.int32)[:, None]
+    # Running max / min along x, a row at a time: np.maximum.accumulate along axis 0 walks
+    # the image column by column, five times slower; the values are the same.
+    prev_x = np.where(has, rows, np.int32(-1))
+    for i in range(1, n_x):
+        np.maximum(prev_x[i - 1], prev_x[i], out=prev_x[i])
+    next_x = np.where(has, rows, np.int32(n_x))
+    for i in range(n_x - 2, -1, -1):
+        np.minimum(next_x[i + 1], next_x[i], out=next_x[i])
     return RangeImage(
         counts.astype(np.int32), mean, mean_x, prev_x, next_x, x0_m, bin_x_m, ba, axis_yz
     )
@@ -147,20 +160,27 @@ def _bracket_test(
     qx = queries[:, 0]
     base = _base_bins(image, params)
     beyond, short_of = rng + tol_m, rng - tol_m  # the same sums in every pass, formed once
+    # The image's cells by flat index: np.take of (row * n_a + angle) reads what indexing
+    # with the two arrays reads, several times faster.
+    counts, mean_x = image.counts.ravel(), image.mean_x_m.ravel()
+    mean_range = image.mean_range_m.ravel()
+    prev_x, next_x = image.prev_x.ravel(), image.next_x.ravel()
+    row = ix * n_a
     for da in range(-int(wa.max()), int(wa.max()) + 1):
         use = np.abs(da) <= wa
         core = abs(da) <= base
         ja = (ia + da) % n_a
+        here = row + ja
         # A line in the query's own row is on whichever side its mean x says.
-        own = image.counts[ix, ja] > 0
-        own_x = image.mean_x_m[ix, ja]
-        left = np.where(own & (own_x <= qx), ix, image.prev_x[ix - 1, ja])
-        right = np.where(own & (own_x > qx), ix, image.next_x[ix + 1, ja])
+        own = np.take(counts, here) > 0
+        own_x = np.take(mean_x, here)
+        left = np.where(own & (own_x <= qx), ix, np.take(prev_x, here - n_a))
+        right = np.where(own & (own_x > qx), ix, np.take(next_x, here + n_a))
         for side, jx in enumerate((left, right)):
             valid = use & inside & (jx >= 0) & (jx < n_x) & (np.abs(jx - ix) <= gap)
-            jxc = np.clip(jx, 0, n_x - 1)
-            c = np.where(valid, image.counts[jxc, ja], 0).astype(np.float64)
-            m = image.mean_range_m[jxc, ja].astype(np.float64)
+            cell = np.clip(jx, 0, n_x - 1) * n_a + ja
+            c = np.where(valid, np.take(counts, cell), 0).astype(np.float64)
+            m = np.take(mean_range, cell).astype(np.float64)
             if not core:
                 # Beyond the base window, where only the axis's uncertainty reaches: any
                 # surface there may be the one this ray would have met.

@@ -9,6 +9,7 @@ per-point Python.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -62,6 +63,8 @@ class VoxelMap:
     plane_cache: dict[tuple[int, bool], Planes] = field(default_factory=dict, repr=False)
     """Planes already fitted to this map, by (min_points, pooled): registration and detection
     share one reference map."""
+    _dense: list[_DenseIndex | None] = field(default_factory=list, repr=False)
+    """The dense index of :meth:`dense_index`, once built ([None]: the box is too large)."""
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -72,6 +75,68 @@ class VoxelMap:
         idx = np.minimum(idx, len(self.keys) - 1)
         found = self.keys[idx] == keys if len(self.keys) else np.zeros(len(keys), bool)
         return np.where(found, idx, -1)
+
+    def dense_index(self) -> _DenseIndex | None:
+        """The map's voxels in a dense box (built once; None when the box would be too large
+        or the map is empty): the lookups of registration and detection then cost one gather
+        instead of a binary search over the keys."""
+        if not self._dense:
+            self._dense.append(_DenseIndex.of(self.coords) if len(self.keys) else None)
+        return self._dense[0]
+
+    def lookup_coords(self, coords: NDArray[np.int64]) -> NDArray[np.intp]:
+        """Voxel index of each voxel (N, 3) int64, -1 where empty: :meth:`lookup` of
+        ``pack_keys(coords)``, through the dense index where there is one."""
+        dense = self.dense_index()
+        if dense is None:
+            return self.lookup(pack_keys(coords))
+        return dense.find(coords)
+
+
+_DENSE_INDEX_CELLS_MAX = 64_000_000
+"""Cells of a dense index at most (int32: 256 MB); a 120 m tube at 5 cm voxels has 15 M."""
+
+
+@dataclass(frozen=True, eq=False)
+class _DenseIndex:
+    """Voxel index by position in a box one voxel larger on every side than the occupied one.
+
+    lo: (3,) the box's first voxel; dims: (3,) its size in voxels; table: (prod(dims),) int32,
+    the voxel's index in the map or -1. The margin is empty, so a neighbour of any occupied
+    voxel lies inside, and a voxel outside the box clipped onto it finds -1 there.
+    """
+
+    lo: NDArray[np.int64]
+    dims: NDArray[np.int64]
+    table: NDArray[np.int32]
+
+    @classmethod
+    def of(cls, coords: NDArray[np.int64]) -> _DenseIndex | None:
+        lo = coords.min(axis=0) - 1
+        dims = coords.max(axis=0) - lo + 2
+        if float(np.prod(dims.astype(np.float64))) > _DENSE_INDEX_CELLS_MAX:
+            return None
+        table = np.full(int(np.prod(dims)), -1, dtype=np.int32)
+        index = cls(lo, dims, table)
+        table[index.linear(coords)] = np.arange(len(coords), dtype=np.int32)
+        return index
+
+    def linear(self, coords: NDArray[np.int64]) -> NDArray[np.int64]:
+        """(N,) cell of voxels (N, 3) inside the box."""
+        c0, c1, c2 = (coords[:, k] - self.lo[k] for k in range(3))
+        lin: NDArray[np.int64] = (c0 * self.dims[1] + c1) * self.dims[2] + c2
+        return lin
+
+    def offset(self, off: NDArray[np.int64]) -> int:
+        """The cell step of a voxel step ``off`` (3,)."""
+        return int((off[0] * self.dims[1] + off[1]) * self.dims[2] + off[2])
+
+    def find(self, coords: NDArray[np.int64]) -> NDArray[np.intp]:
+        """(N,) voxel index of voxels (N, 3) anywhere, -1 where empty."""
+        c = [np.clip(coords[:, k] - self.lo[k], 0, self.dims[k] - 1) for k in range(3)]
+        lin = (c[0] * self.dims[1] + c[1]) * self.dims[2] + c[2]
+        found: NDArray[np.intp] = np.take(self.table, lin).astype(np.intp)
+        return found
 
 
 _DENSE_CELLS_MAX = 48_000_000
@@ -85,16 +150,27 @@ def _group(coords: list[NDArray[np.int64]]) -> tuple[NDArray[np.int64], NDArray[
     lookup table replaces sorting: two passes over the points and no O(N log N) step.
     """
     lo = np.array([col.min() for col in coords])
-    c = [col - lo[k] for k, col in enumerate(coords)]
-    dims = np.array([ck.max() for ck in c]) + 1
+    dims = np.array([col.max() for col in coords]) - lo + 1
     n_cells = int(np.prod(dims.astype(np.float64)))
     if n_cells <= _DENSE_CELLS_MAX:
-        lin = (c[0] * dims[1] + c[1]) * dims[2] + c[2]
-        occupied = np.flatnonzero(np.bincount(lin, minlength=n_cells))
-        lut = np.full(n_cells, -1, dtype=np.intp)
+        # lin = ((c0 - lo0) * d1 + (c1 - lo1)) * d2 + (c2 - lo2), in place in one array
+        # (integers: the same values in any order of operations).
+        lin = coords[0] - lo[0]
+        lin *= dims[1]
+        lin += coords[1]
+        lin -= lo[1]
+        lin *= dims[2]
+        lin += coords[2]
+        lin -= lo[2]
+        # Marks, not counts: a bool per cell instead of an int64 (the box has millions).
+        seen = np.zeros(n_cells, dtype=bool)
+        seen[lin] = True
+        occupied = np.flatnonzero(seen)
+        # Only occupied cells are ever read back: the table needs no filling.
+        lut = np.empty(n_cells, dtype=np.intp)
         lut[occupied] = np.arange(len(occupied))
         vox = np.stack(np.unravel_index(occupied, tuple(int(d) for d in dims)), axis=1) + lo
-        return vox.astype(np.int64), lut[lin]
+        return vox.astype(np.int64), np.take(lut, lin)
     keys = pack_keys(np.stack(coords, axis=1))
     ukeys, inverse = np.unique(keys, return_inverse=True)
     return unpack_keys(ukeys), inverse.astype(np.intp)
@@ -128,7 +204,8 @@ def build_voxel_map(
     n_vox = len(vox)
     counts = np.bincount(point_voxel, minlength=n_vox).astype(np.int64)
     # Statistics relative to each voxel's corner keep float64 sums exact enough far from 0.
-    q = [pts[:, k].astype(np.float64) - coords[k] * size[k] for k in range(3)]
+    # (A float32 column is promoted exactly: the same differences as of its float64 copy.)
+    q = [pts[:, k] - coords[k] * size[k] for k in range(3)]
     sums = np.stack([np.bincount(point_voxel, weights=q[k], minlength=n_vox) for k in range(3)], 1)
     n = counts[:, None].astype(np.float64)
     local_mean = sums / n
@@ -181,20 +258,36 @@ def pooled_moments(
     if vmap.covariances is None:
         raise ValueError("pooled_moments needs a voxel map built with covariances")
     n = vmap.counts.astype(np.float64)
-    second = vmap.covariances + vmap.means[:, :, None] * vmap.means[:, None, :]
-    cnt = np.zeros(len(vmap))
-    s1 = np.zeros((len(vmap), 3))
-    s2 = np.zeros((len(vmap), 3, 3))
+    m, c = vmap.means, vmap.covariances
+    # Per voxel and once, the sums each neighbour adds: its count, count times mean and count
+    # times second moments (the upper triangle: the moments are symmetric exactly). A last
+    # row of zeros stands for an empty neighbour, so every voxel adds a row for every offset
+    # (adding 0.0 leaves the sums as they were) and no subset is gathered and scattered.
+    sums = np.zeros((len(vmap) + 1, 10))
+    sums[:-1, 0] = n
+    sums[:-1, 1:4] = n[:, None] * m
+    for k, (i, j) in enumerate(_UPPER):
+        sums[:-1, 4 + k] = n * (c[:, i, j] + m[:, i] * m[:, j])
+    acc = np.zeros((len(vmap), 10))
+    dense = vmap.dense_index()
+    own = dense.linear(vmap.coords) if dense is not None else None
     for off in _NEIGHBOURS:
-        idx = vmap.lookup(pack_keys(vmap.coords + off))
-        rows = np.flatnonzero(idx >= 0)  # voxels with this neighbour; rows, not a mask: faster
-        j = idx[rows]
-        cnt[rows] += n[j]
-        s1[rows] += n[j, None] * np.take(vmap.means, j, axis=0)
-        s2[rows] += n[j, None, None] * np.take(second, j, axis=0)
-    mean = s1 / cnt[:, None]
-    cov = s2 / cnt[:, None, None] - mean[:, :, None] * mean[:, None, :]
+        idx: NDArray[np.signedinteger[Any]]
+        if dense is not None and own is not None:
+            # Every neighbour of an occupied voxel lies in the dense box: one gather.
+            idx = np.take(dense.table, own + dense.offset(off))
+        else:
+            idx = vmap.lookup(pack_keys(vmap.coords + off))
+        acc += np.take(sums, idx, axis=0)  # index -1: the row of zeros
+    cnt = acc[:, 0]
+    mean = acc[:, 1:4] / cnt[:, None]
+    cov = np.empty((len(vmap), 3, 3))
+    for k, (i, j) in enumerate(_UPPER):
+        cov[:, i, j] = cov[:, j, i] = acc[:, 4 + k] / cnt - mean[:, i] * mean[:, j]
     return cnt, mean, cov
+
+
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 def fit_planes(vmap: VoxelMap, min_points: int = 5, *, pooled: bool = True) -> Planes:

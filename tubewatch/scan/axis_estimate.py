@@ -186,7 +186,9 @@ def estimate_axis(points: NDArray[np.floating], *, seed: int = 0) -> AxisEstimat
     if len(pts) < 1000:
         return AxisEstimate((0.0, 0.0), FAILED_SIGMA_M, np.inf, 0.0, "failed", 0)
     yz = pts[:, 1:]
-    lo, hi = yz.min(axis=0), yz.max(axis=0)
+    # Column by column: a reduction over axis 0 of the strided (N, 2) view is ten times slower.
+    lo = np.array([yz[:, 0].min(), yz[:, 1].min()])
+    hi = np.array([yz[:, 0].max(), yz[:, 1].max()])
     a, b = _pairs_in_order(yz, 3000, seed)
     c = _grid(lambda k: _grid_costs(a, b, k), lo, hi, 17, 3)
     a, b = _pairs_in_order(yz, 20000, seed + 1)
@@ -224,9 +226,13 @@ def _window_scatter(
     rolls moves its axis, and then the scatter shows it."""
     k = 6
     found = []
-    for i, idx in enumerate(np.array_split(np.arange(len(pts)), k)):
+    # The windows of np.array_split(points, k): the first len % k one point longer.
+    each, extra = divmod(len(pts), k)
+    bounds = [i * each + min(i, extra) for i in range(k + 1)]
+    for i in range(k):
         if method == "firing-order":
-            a, b = _pairs_in_order(pts[idx, 1:], 4000, seed + i)
+            # A view of the window, not a copy of it.
+            a, b = _pairs_in_order(pts[bounds[i] : bounds[i + 1], 1:], 4000, seed + i)
         else:
             part = slices[i::k]
             a, b = _pairs_sorted(part, c)
