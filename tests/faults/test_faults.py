@@ -27,6 +27,7 @@ import httpx
 import pytest
 import sqlalchemy as sa
 
+from backend.core.broker import COMPARE_TASK, make_celery
 from backend.models import Anomaly, Artefact, Comparison, Scan
 from tests.backend.scenes import tube_scan
 from tests.backend.stack import (
@@ -348,6 +349,48 @@ def test_postgres_and_redis_restarted_under_load_lose_nothing(tmp_path: Path) ->
             _redis_start()
             if worker is not None:
                 worker.stop()
+
+
+@pytest.mark.postgres
+@pytest.mark.redis
+def test_a_worker_holding_messages_when_redis_restarts_comes_back_and_runs_the_next_job(
+    tmp_path: Path,
+) -> None:
+    with postgres_stack(tmp_path / "pg") as stack:
+        admin, mover, operator = (stack.token(r) for r in ("admin", "mover", "operator"))
+        worker = start_worker(stack)
+        try:
+            # Messages the worker holds unacknowledged (as retries waiting for their countdown
+            # are): closing the connection Redis dropped restores them through a connection
+            # already torn down (kombu), and Celery stops on an "Unrecoverable error".
+            celery = make_celery(stack.settings)
+            for i in range(3):
+                celery.send_task(
+                    COMPARE_TASK, args=[900_000 + i], queue=stack.settings.queue_name, countdown=60
+                )
+            deadline = time.monotonic() + 30
+            while worker.log_path.read_text(errors="replace").count(" received") < 3:
+                assert time.monotonic() < deadline, worker.log_tail()
+                time.sleep(0.1)
+            _redis_restart()
+            deadline = time.monotonic() + 60
+            while worker.log_path.read_text(errors="replace").count("ready on queue") < 2:
+                assert worker.process.poll() is None, worker.log_tail()
+                assert time.monotonic() < deadline, worker.log_tail()
+                time.sleep(0.2)
+            log = worker.log_path.read_text(errors="replace")
+            assert "Unrecoverable error" in log and "starting it again" in log, log[-3000:]
+            assert worker.process.poll() is None  # the same process, started afresh
+            with running(stack) as api, api.http(admin) as http:
+                seg = make_segment(http, admin)
+                assert upload(http, mover, seg["id"], REFERENCE).status_code == 201
+                r = upload(http, mover, seg["id"], CHANGED, kind="comparison")
+                cid = r.json()["comparison"]["id"]
+                done = wait_for_comparison(http, operator, cid, timeout_s=120, worker=worker)
+                assert done["status"] == "done", done
+        finally:
+            _redis_start()
+            worker.stop()
 
 
 # --- the disk full -----------------------------------------------------------------------
