@@ -155,10 +155,21 @@ class Storage(ABC):
 
     # --- the backend's part ----------------------------------------------------------------
 
-    @abstractmethod
     def put(self, temp: Path, category: str, suffix: str, sha256: str | None = None) -> StoredFile:
         """Move a finished temp file into the store under its sha256; the temp file is gone
         afterwards (moved, uploaded or, for content stored already, removed)."""
+        sha = sha256 or sha256_of(temp)
+        size = temp.stat().st_size
+        relative = self.relative_for(category, sha, suffix)
+        if self.exists(relative):
+            temp.unlink(missing_ok=True)
+            return StoredFile(relative, sha, size, created=False)
+        self._place(temp, relative, sha)
+        return StoredFile(relative, sha, size, created=True)
+
+    @abstractmethod
+    def _place(self, temp: Path, relative: str, sha256: str) -> None:
+        """Move ``temp`` into the store as ``relative``, which holds nothing yet."""
 
     @abstractmethod
     def exists(self, relative: str) -> bool: ...
@@ -207,20 +218,13 @@ class LocalStorage(Storage):
             raise ValueError(f"stored path {relative!r} leaves the store")
         return path
 
-    def put(self, temp: Path, category: str, suffix: str, sha256: str | None = None) -> StoredFile:
-        sha = sha256 or sha256_of(temp)
-        size = temp.stat().st_size
-        relative = self.relative_for(category, sha, suffix)
+    def _place(self, temp: Path, relative: str, sha256: str) -> None:
         final = self.absolute(relative)
-        if final.exists():
-            temp.unlink(missing_ok=True)
-            return StoredFile(relative, sha, size, created=False)
         final.parent.mkdir(parents=True, exist_ok=True)
         with temp.open("rb") as f:
             os.fsync(f.fileno())
         os.replace(temp, final)
         _fsync_dir(final.parent)
-        return StoredFile(relative, sha, size, created=True)
 
     def exists(self, relative: str) -> bool:
         return self.absolute(relative).is_file()
@@ -393,23 +397,16 @@ class S3Storage(Storage):
 
     # --- the interface ---------------------------------------------------------------------
 
-    def put(self, temp: Path, category: str, suffix: str, sha256: str | None = None) -> StoredFile:
-        sha = sha256 or sha256_of(temp)
-        size = temp.stat().st_size
-        relative = self.relative_for(category, sha, suffix)
-        if self.exists(relative):
-            temp.unlink(missing_ok=True)
-            return StoredFile(relative, sha, size, created=False)
+    def _place(self, temp: Path, relative: str, sha256: str) -> None:
         with self._calls("upload"):
             self.client.upload_file(
                 str(temp),
                 self.bucket,
                 self.key(relative),
-                ExtraArgs={"Metadata": {"sha256": sha}},
+                ExtraArgs={"Metadata": {"sha256": sha256}},
                 Config=self._transfer,
             )
         self._keep(temp, relative)  # this process likely reads it next (an export, a check)
-        return StoredFile(relative, sha, size, created=True)
 
     def exists(self, relative: str) -> bool:
         try:
