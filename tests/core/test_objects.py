@@ -45,9 +45,18 @@ def test_an_object_on_two_sparse_lines_is_one_group_whatever_the_lines_phase() -
     changed = np.ones(len(pts), bool)
     assert group_points(pts, changed, PARAMS, 4).n_groups == 2  # cubes: the lines split
     assert group_points(pts, changed, PARAMS, 4, line_spacing_m=0.05).n_groups == 1
-    # Lines farther apart than the bridge are not joined: each stays a group of its own.
+    # Lines farther apart than the bridge join only where they cut the same cross-section:
+    # one face seen on lines 9 cm apart is one group; stray pieces on those lines that share
+    # no footprint stay apart.
     far = np.vstack([_line(6.40), _line(6.49)])
-    assert group_points(far, np.ones(len(far), bool), PARAMS, 4, line_spacing_m=0.09).n_groups == 2
+    assert group_points(far, np.ones(len(far), bool), PARAMS, 4, line_spacing_m=0.09).n_groups == 1
+    shifted = _line(6.49) + np.array([0.0, 0.3, 0.0])  # 30 cm across: another footprint
+    apart = np.vstack([_line(6.40), shifted])
+    grouped = group_points(apart, np.ones(len(apart), bool), PARAMS, 4, line_spacing_m=0.09)
+    assert grouped.n_groups == 2
+    # Nor do lines beyond 1.25 spacings: one line between them is missing.
+    gap = np.vstack([_line(6.40), _line(6.58)])
+    assert group_points(gap, np.ones(len(gap), bool), PARAMS, 4, line_spacing_m=0.09).n_groups == 2
 
 
 def test_more_faces_of_a_displaced_object_join_it_rather_than_a_second_mark() -> None:

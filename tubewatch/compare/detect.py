@@ -33,7 +33,7 @@ from scipy.spatial import cKDTree
 
 from tubewatch.compare.free_space import FreeSpaceParams, free_space_test, polar
 from tubewatch.compare.scan_model import ScanModel
-from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes, voxel_coords
+from tubewatch.compare.voxel import VoxelMap, build_voxel_map, voxel_coords
 
 XBound = Callable[[NDArray[np.float64]], NDArray[np.float64]]
 """How far registration's x may be off (metres) at points (K, 3) of the reference frame."""
@@ -72,12 +72,16 @@ class DirectionResult:
     changed: (N,) bool, in space B observed as empty.
     visible_in_other: (N,) bool, B had rays through the point's window that reached it.
     lod_m: (N,) float32, the tolerance used along the ray.
+    min_extent_x_m: B's lines were farther apart than ``FreeSpaceParams.max_line_gap_m``, so
+    its free space was taken between lines this far apart or more: a change of A narrower
+    than this along x may be something that stood between B's lines unseen (0: no such limit).
     """
 
     deviation_m: NDArray[np.float32]
     changed: NDArray[np.bool_]
     visible_in_other: NDArray[np.bool_]
     lod_m: NDArray[np.float32]
+    min_extent_x_m: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,7 +112,7 @@ def tolerance(
         # B's own surface where the query lies: a depth edge or mixed pixels there (a cable
         # before a ceiling) make B's evidence of free space unsure. A's own roughness is not
         # used: a new object is rough against what surrounds it.
-        planes_b = fit_planes(b.planes, min_points=4)
+        planes_b = b.fitted_planes(min_points=4)
         vox = b.planes.lookup_coords(voxel_coords(centroids, b.planes.size_m))
         local = np.where(vox >= 0, planes_b.sigma_m[np.maximum(vox, 0)], sb)
         tol = tol + params.roughness_k * np.sqrt(np.maximum(local**2 - sb**2, 0.0))
@@ -136,17 +140,38 @@ def detect_direction(
     _, rng = polar(centroids, b.axis_yz_m)
     extra = params.free_space.axis_sigmas * b.geometry.axis_sigma_m / np.maximum(rng, 0.05)
     image = b.range_image(*x_range, params.free_space)
+    test, min_extent = line_gap(b, params.free_space)
     changed_v, visible_v = free_space_test(
-        centroids, tol, bound, image, params.free_space, extra_window_rad=extra
+        centroids, tol, bound, image, test, extra_window_rad=extra
     )
     changed_v &= vox_a.counts >= params.min_voxel_points
-    deviation = _deviation_to_planes(a.points, vox_a, b.planes, params)
+    deviation = _deviation_to_planes(a.points, vox_a, b, params)
     return DirectionResult(
         deviation_m=deviation,
         changed=changed_v[vox_a.point_voxel],
         visible_in_other=visible_v[vox_a.point_voxel],
         lod_m=tol[vox_a.point_voxel].astype(np.float32),
+        min_extent_x_m=min_extent,
     )
+
+
+SPAN_MARGIN = 0.9
+"""A change must span this share of B's line spacing along x where B's lines are sparse: the
+spacing as estimated varies by some per cent along a run (speed, encoder scale)."""
+
+
+def line_gap(b: ScanModel, params: FreeSpaceParams) -> tuple[FreeSpaceParams, float]:
+    """The free-space settings for tests against B, and the least x-extent of what they find.
+
+    Where B is a line scan whose lines lie farther apart than ``max_line_gap_m``, B's lines
+    bracketing a query may be ``gap_line_spacings`` of its spacings apart, and only changes
+    spanning B's spacing count: nothing that wide fits between two of B's lines unseen.
+    """
+    spacing = b.line_spacing_m
+    wide = params.gap_line_spacings * spacing
+    if not b.lines.is_line_scan or wide <= params.max_line_gap_m:
+        return params, 0.0
+    return params.model_copy(update={"max_line_gap_m": wide}), SPAN_MARGIN * spacing
 
 
 def detect_changes(
@@ -184,16 +209,17 @@ def detect_changes(
 
 
 def _deviation_to_planes(
-    points: NDArray[np.float64], own: VoxelMap, other: VoxelMap, params: DetectionParams
+    points: NDArray[np.float64], own: VoxelMap, b: ScanModel, params: DetectionParams
 ) -> NDArray[np.float32]:
-    """Signed distance of each point (N, 3) to the nearest plane of ``other``'s plane map.
+    """Signed distance of each point (N, 3) to the nearest plane of scan B's plane map.
 
-    The plane is chosen once per voxel of ``own`` (the points' own small voxels): the other
+    The plane is chosen once per voxel of ``own`` (the points' own small voxels): B's plane
     map's voxel at the same place when it holds a plane (most of a tube), else the nearest plane
     centre within ``support_radius_m`` (what changed). Every point is then projected on its
     voxel's plane: full resolution at the cost of a per-voxel choice.
     """
-    planes = fit_planes(other, min_points=4)
+    other = b.planes
+    planes = b.fitted_planes(min_points=4)
     usable = np.flatnonzero(planes.well_defined)
     if len(usable) == 0:
         return np.full(len(points), np.nan, np.float32)

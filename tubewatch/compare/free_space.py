@@ -46,7 +46,12 @@ class FreeSpaceParams(BaseModel):
     axis_sigmas: float = 3.0
     """The window widens by this many of the axis's uncertainty, seen from the query."""
     max_line_gap_m: float = 0.10
-    """Lines of B bracketing a query must lie within this of each other."""
+    """Lines of B bracketing a query must lie within this of each other..."""
+    gap_line_spacings: float = 1.6
+    """... or within this many of B's line spacings, where B is a line scan whose lines are
+    farther apart than that (the limit would otherwise rule out every query). Something
+    narrower than B's line spacing along x can then stand between two of B's lines unseen:
+    what such a test finds must span B's spacing along x (see ``DirectionResult``)."""
     min_free_fraction: float = 0.8
     """Share of a line's returns in the window that must pass beyond the query."""
     min_ray_returns: int = 3

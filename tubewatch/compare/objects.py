@@ -1,6 +1,7 @@
 """Anomaly objects: changed points grouped into things an operator can act on.
 
-Changed points of each direction are grouped by connected voxels (26-neighbourhood); groups too
+Changed points of each direction are grouped by connected voxels (26-neighbourhood), and where
+scan lines are sparse, across neighbouring lines whose pieces share a cross-section; groups too
 small to be an object (noise, a single stray line) are dropped. A missing group and an appeared
 group close to each other are one object that moved: kind "displaced".
 """
@@ -34,7 +35,13 @@ class ObjectParams(BaseModel):
     """Along x the voxels are at least 1.25 scan-line spacings long where lines are up to this
     far apart, so the same object seen on consecutive lines is one group whatever the lines'
     phase (two lines 50 mm apart could fall in 4 cm voxels with an empty one between). Not
-    beyond: lines 9 cm apart joined stray one-line groups into false two-line objects."""
+    beyond: lines 9 cm apart joined stray one-line groups into false two-line objects; there
+    groups join across lines only where their cross-sections overlap (``join_overlap``)."""
+    join_overlap: float = 0.5
+    """Where lines are sparser than ``bridge_lines_up_to_m``, groups on neighbouring lines are
+    one object when their cross-sections overlap by this share of the smaller one..."""
+    join_min_span_m: float = 0.08
+    """... and each spans at least this across the tube (in y or z)."""
     min_points: int = 15
     min_partner_points: int = 4
     """A smaller group still counts as the other half of a displacement (a move along x often
@@ -142,12 +149,62 @@ def group_points(
     grid[v[:, 0], v[:, 1], v[:, 2]] = True
     comp, n = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
     lab = comp[v[:, 0], v[:, 1], v[:, 2]] - 1
+    if line_spacing_m > params.bridge_lines_up_to_m and n > 1:
+        lab, n = _join_across_lines(p, lab, n, line_spacing_m, params)
     counts = np.bincount(lab, minlength=n)
     keep = counts >= (params.min_points if min_points is None else min_points)
     remap = np.full(n, -1, dtype=np.int32)
     remap[keep] = np.arange(int(keep.sum()), dtype=np.int32)
     labels[idx] = remap[lab]
     return Grouping(labels, int(keep.sum()))
+
+
+def _join_across_lines(
+    p: NDArray[np.float64],
+    lab: NDArray[np.int64],
+    n: int,
+    spacing_m: float,
+    params: ObjectParams,
+) -> tuple[NDArray[np.int64], int]:
+    """Where lines lie farther apart than ``bridge_lines_up_to_m``, one object seen on several
+    lines is one group per line. Groups on neighbouring lines (within 1.25 spacings along x)
+    join when their cross-sections overlap: each covers at least ``join_overlap`` of the
+    smaller one's box in y and z (grown by a cluster voxel), and each spans at least
+    ``join_min_span_m`` across the tube. Stray groups on two lines rarely share a footprint;
+    an object's slices do. (Slivers a few centimetres across do too, on anything that runs
+    along the tube, as a pipe's edge: they stay apart.)"""
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    np.minimum.at(lo, lab, p)
+    np.maximum.at(hi, lab, p)
+    grow = params.cluster_voxel_m / 2
+    lo_yz, hi_yz = lo[:, 1:] - grow, hi[:, 1:] + grow
+    area = np.prod(hi_yz - lo_yz, axis=1)
+    wide = (hi[:, 1:] - lo[:, 1:]).max(axis=1) >= params.join_min_span_m
+    parent = np.arange(n)
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = int(parent[i])
+        return i
+
+    order = np.argsort(lo[:, 0])
+    reach = 1.25 * spacing_m
+    for k, i in enumerate(order):
+        if not wide[i]:
+            continue
+        for j in order[k + 1 :]:
+            if lo[j, 0] - hi[i, 0] > reach:
+                break
+            inter = np.clip(
+                np.minimum(hi_yz[i], hi_yz[j]) - np.maximum(lo_yz[i], lo_yz[j]), 0, None
+            )
+            if wide[j] and np.prod(inter) >= params.join_overlap * min(area[i], area[j]):
+                parent[root(int(j))] = root(int(i))
+    roots = np.array([root(i) for i in range(n)])
+    _, joined = np.unique(roots, return_inverse=True)
+    return joined[lab], int(joined.max()) + 1
 
 
 @dataclass(frozen=True)
@@ -198,12 +255,16 @@ def build_anomalies(
     in_envelope: NDArray[np.bool_] | None = None,
     comparison_line_spacing_m: float = 0.0,
     reference_line_spacing_m: float = 0.0,
+    comparison_min_extent_x_m: float = 0.0,
+    reference_min_extent_x_m: float = 0.0,
 ) -> Objects:
     """Anomalies from both directions' groups, with per-point anomaly ids for each cloud.
 
     Returns the anomalies, comparison labels (M,) and reference labels (N,), -1 where a point
     belongs to no anomaly. ``in_envelope`` (M,) marks comparison points inside the vehicle
-    envelope: an anomaly touching it is critical.
+    envelope: an anomaly touching it is critical. ``*_min_extent_x_m``: a group of that
+    direction narrower than this along x does not stand alone (the other scan's lines were too
+    sparse to have seen it; see ``DirectionResult.min_extent_x_m``).
     """
     cmp = np.asarray(comparison_points, dtype=np.float64)
     ref = np.asarray(reference_points, dtype=np.float64)
@@ -212,8 +273,12 @@ def build_anomalies(
 
     # Groups come down to ``min_partner_points``; only those of ``min_points`` stand alone,
     # and with sparse lines only those seen on two lines.
-    verdict_a = [_verdict(a, comparison_line_spacing_m, params) for a in appeared]
-    verdict_m = [_verdict(m, reference_line_spacing_m, params) for m in missing]
+    verdict_a = [
+        _verdict(a, comparison_line_spacing_m, comparison_min_extent_x_m, params) for a in appeared
+    ]
+    verdict_m = [
+        _verdict(m, reference_line_spacing_m, reference_min_extent_x_m, params) for m in missing
+    ]
     big_a = [v == "stands" for v in verdict_a]
     big_m = [v == "stands" for v in verdict_m]
     # Pair each missing group with the nearest appeared group within reach: a displacement.
@@ -322,16 +387,20 @@ def build_anomalies(
 
 
 def _verdict(
-    g: _Group, spacing_m: float, params: ObjectParams
+    g: _Group, spacing_m: float, min_extent_x_m: float, params: ObjectParams
 ) -> Literal["stands", "small", "unconfirmed"]:
     """Whether a group may stand alone as an anomaly: big enough, and where lines are sparse
     seen on two lines. Seen on one sparse line only, the other scan's lines either side are too
-    far apart to vouch that nothing was there: unconfirmed, not raised."""
+    far apart to vouch that nothing was there: unconfirmed, not raised. Likewise a group
+    narrower along x than ``min_extent_x_m`` (the other scan's lines were that far apart)."""
     if len(g.points) < params.min_points:
         return "small"
     lo, hi = g.bbox
-    one_line = (hi[0] - lo[0]) < 0.5 * spacing_m
+    extent_x = hi[0] - lo[0]
+    one_line = extent_x < 0.5 * spacing_m
     if one_line and spacing_m > params.single_line_max_spacing_m:
+        return "unconfirmed"
+    if extent_x < min_extent_x_m:
         return "unconfirmed"
     return "stands"
 

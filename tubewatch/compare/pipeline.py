@@ -253,7 +253,7 @@ def _compare(
         reference_map=(
             ref_model.planes if params.registration.voxel_size_m == det.plane_voxel_m else None
         ),
-        reference_line_spacing_m=ref_model.line_spacing_m,
+        reference_lines=ref_model.lines,
         on_progress=lambda f, s: on_progress(0.45 * f, s),
     )
     cmp_aligned = reg.apply(cmp_cloud.points)
@@ -308,6 +308,8 @@ def _compare(
         in_envelope=env_mask,
         comparison_line_spacing_m=cmp_model.line_spacing_m,
         reference_line_spacing_m=ref_model.line_spacing_m,
+        comparison_min_extent_x_m=changes.comparison.min_extent_x_m,
+        reference_min_extent_x_m=changes.reference.min_extent_x_m,
     )
     if env_mask is not None:
         objects = add_envelope_intrusions(

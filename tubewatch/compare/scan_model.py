@@ -13,9 +13,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tubewatch.compare.free_space import FreeSpaceParams, RangeImage, bin_x_for, build_range_image
-from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes
+from tubewatch.compare.voxel import Planes, VoxelMap, build_voxel_map, fit_planes
 from tubewatch.scan.geometry import ScannerGeometry
-from tubewatch.scan.lines import estimate_line_spacing
+from tubewatch.scan.lines import LineStructure, line_structure
 
 
 @dataclass(frozen=True, eq=False)
@@ -23,13 +23,13 @@ class ScanModel:
     """points: (N, 3) float64, metres, in the comparison's frame (the reference's local frame);
     geometry: the scanner's axis in that frame; planes: the plane map (voxels of
     ``plane_voxel_m`` with covariances); noise_sigma_m: the sensor's noise along surface
-    normals; line_spacing_m: the distance between scan lines along x."""
+    normals; lines: how the scan samples x (the distance between its lines)."""
 
     points: NDArray[np.float64]
     geometry: ScannerGeometry
     planes: VoxelMap
     noise_sigma_m: float
-    line_spacing_m: float
+    lines: LineStructure
     _images: dict[tuple[float, float, FreeSpaceParams], RangeImage] = field(
         default_factory=dict, repr=False
     )
@@ -49,11 +49,21 @@ class ScanModel:
             if planes is not None
             else build_voxel_map(pts, plane_voxel_m, with_covariance=True)
         )
-        return cls(pts, geometry, vmap, noise_sigma(vmap), estimate_line_spacing(pts))
+        lines = line_structure(pts)
+        return cls(pts, geometry, vmap, noise_sigma(vmap, lines.is_line_scan), lines)
 
     @property
     def axis_yz_m(self) -> tuple[float, float]:
         return self.geometry.axis_yz_m
+
+    @property
+    def line_spacing_m(self) -> float:
+        """The distance between scan lines along x (metres)."""
+        return self.lines.spacing_m
+
+    def fitted_planes(self, min_points: int = 4) -> Planes:
+        """The plane map's planes (fitted once), as this scan's sampling allows."""
+        return fit_planes(self.planes, min_points, line_scan=self.lines.is_line_scan)
 
     def range_image(self, x0_m: float, x1_m: float, params: FreeSpaceParams) -> RangeImage:
         """The scan's range image about its axis over [x0_m, x1_m) (cached)."""
@@ -66,9 +76,10 @@ class ScanModel:
         return self._images[key]
 
 
-def noise_sigma(vmap: VoxelMap) -> float:
-    """Robust sensor noise: the median spread of well-filled voxels along their normal."""
-    planes = fit_planes(vmap, min_points=4)
+def noise_sigma(vmap: VoxelMap, line_scan: bool = False) -> float:
+    """Robust sensor noise: the median spread of well-filled voxels along their normal
+    (line_scan: see :func:`~tubewatch.compare.voxel.fit_planes`)."""
+    planes = fit_planes(vmap, min_points=4, line_scan=line_scan)
     sel = planes.well_defined & (vmap.counts >= 10)
     if not sel.any():
         return 0.01

@@ -60,9 +60,9 @@ class VoxelMap:
     covariances: NDArray[np.float64] | None
     point_voxel: NDArray[np.intp]
     size_m: NDArray[np.float64]
-    plane_cache: dict[tuple[int, bool], Planes] = field(default_factory=dict, repr=False)
-    """Planes already fitted to this map, by (min_points, pooled): registration and detection
-    share one reference map."""
+    plane_cache: dict[tuple[int, bool, bool], Planes] = field(default_factory=dict, repr=False)
+    """Planes already fitted to this map, by (min_points, pooled, line_scan): registration and
+    detection share one reference map."""
     _dense: list[_DenseIndex | None] = field(default_factory=list, repr=False)
     """The dense index of :meth:`dense_index`, once built ([None]: the box is too large)."""
 
@@ -290,25 +290,40 @@ def pooled_moments(
 _UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
-def fit_planes(vmap: VoxelMap, min_points: int = 5, *, pooled: bool = True) -> Planes:
+def fit_planes(
+    vmap: VoxelMap, min_points: int = 5, *, pooled: bool = True, line_scan: bool = False
+) -> Planes:
     """Plane per voxel from its covariance (smallest eigenvector).
 
     Voxels whose points lie on one scan line are rank-deficient (a line, not a plane); there the
     surface is taken as extruded along x (the tube's axis), so the normal is the in-plane
     perpendicular of the line direction. That is the right guess for tube walls and fixtures,
     which the scan plane cuts across.
+
+    line_scan: the map is of a cross-section line scan (:class:`tubewatch.scan.lines.
+    LineStructure`). Such a scanner never samples a surface facing along x, so a plane facing
+    x is one line bending across the neighbourhood (a corner, a round wall, lines farther apart
+    than the neighbourhood): its points say nothing along x. It is taken as extruded too, the
+    normal the in-plane one of the points' spread in y and z. (Left as fitted, such a plane
+    reads the line's own thinness as the sensor's noise and another line's x offset as
+    misalignment.) A scan from a 3D scanner does see surfaces facing x: not for it.
     """
     if vmap.covariances is None:
         raise ValueError("fit_planes needs a voxel map built with covariances")
-    cached = vmap.plane_cache.get((min_points, pooled))
+    key = (min_points, pooled, line_scan)
+    cached = vmap.plane_cache.get(key)
     if cached is not None:
         return cached
-    planes = _fit_planes(vmap, min_points, pooled)
-    vmap.plane_cache[(min_points, pooled)] = planes
+    planes = _fit_planes(vmap, min_points, pooled, line_scan)
+    vmap.plane_cache[key] = planes
     return planes
 
 
-def _fit_planes(vmap: VoxelMap, min_points: int, pooled: bool) -> Planes:
+_FACING_X = 0.9
+"""|normal_x| above this: a plane facing along the tube's axis."""
+
+
+def _fit_planes(vmap: VoxelMap, min_points: int, pooled: bool, line_scan: bool) -> Planes:
     assert vmap.covariances is not None
     if pooled:
         counts, centres, covs = pooled_moments(vmap)
@@ -330,6 +345,13 @@ def _fit_planes(vmap: VoxelMap, min_points: int, pooled: bool) -> Planes:
         normals[idx[ok]] = n[ok]
         # Residual spread perpendicular to the line within the scan plane.
         sigma[idx[ok]] = np.sqrt(np.maximum(evals[idx[ok], 1], 0.0))
+    if line_scan:
+        facing_x = np.flatnonzero(np.abs(normals[:, 0]) > _FACING_X)
+        if len(facing_x):
+            yz_vals, yz_vecs = np.linalg.eigh(covs[facing_x][:, 1:, 1:])
+            normals[facing_x] = 0.0
+            normals[facing_x, 1:] = yz_vecs[:, :, 0]
+            sigma[facing_x] = np.sqrt(np.maximum(yz_vals[:, 0], 0.0))
     well = (vmap.counts >= min_points) & (np.sqrt(np.maximum(evals[:, 2], 0.0)) > 1e-4)
     well &= counts >= min_points
     return Planes(normals, sigma, well, centres)

@@ -36,7 +36,12 @@ from tubewatch.compare.register.along_track import (
 from tubewatch.compare.register.global_init import fpfh_ransac
 from tubewatch.compare.register.icp import apply_transform, residual_rms, robust_icp
 from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes
-from tubewatch.scan.lines import estimate_line_spacing, line_spacing_sample
+from tubewatch.scan.lines import (
+    LineStructure,
+    estimate_line_spacing,
+    line_spacing_sample,
+    line_structure,
+)
 from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
 
 __all__ = [
@@ -214,7 +219,7 @@ def register(
     T_init: NDArray[np.float64] | None = None,
     global_init: bool = False,
     reference_map: VoxelMap | None = None,
-    reference_line_spacing_m: float | None = None,
+    reference_lines: LineStructure | None = None,
     on_progress: ProgressFn = no_progress,
 ) -> RegistrationResult:
     """Align ``comparison`` to ``reference``.
@@ -224,7 +229,7 @@ def register(
     global_init: no prior exists: the seed paper's FPFH + RANSAC gives the initial guess.
     reference_map: the reference's voxel map at ``voxel_size_m`` with covariances, when the
         caller has it already (the pipeline shares it with detection).
-    reference_line_spacing_m: the reference's line spacing, when the caller has it already.
+    reference_lines: the reference's line structure, when the caller has it already.
     """
     ref = reference.finite().points.astype(np.float64)
     cmp = comparison.finite().points.astype(np.float64)
@@ -241,11 +246,10 @@ def register(
     on_progress(0.05, "register: downsample")
     if reference_map is None:
         reference_map = build_voxel_map(ref, params.voxel_size_m, with_covariance=True)
-    spacing_ref = (
-        estimate_line_spacing(ref) if reference_line_spacing_m is None else reference_line_spacing_m
-    )
+    lines = line_structure(ref) if reference_lines is None else reference_lines
+    spacing_ref = lines.spacing_m
     pooled = spacing_ref > params.pooled_planes_above_spacing_m
-    planes = fit_planes(reference_map, min_points=4, pooled=pooled)
+    planes = fit_planes(reference_map, min_points=4, pooled=pooled, line_scan=lines.is_line_scan)
     if int(planes.well_defined.sum()) < 50:
         raise ValueError(
             f"the reference has only {int(planes.well_defined.sum())} planar patches: "
