@@ -19,12 +19,22 @@ Sec. 3.3 of the paper, step by step:
 
 Only comparison points are tested (the paper's direction), so every detection has the kind
 "changed". Rigid throughout: Open3D's ICP has no along-track scale or shear.
+
+As one process, the way the paper's method would be run on two files (the whole process is what
+``benchmarks.bench_scaling`` times against ``tubewatch compare``): ``python -m
+benchmarks.baseline_open3d REF CMP [--variant fpfh|prior] [--normals full|voxel] [--threshold M]
+[--json OUT]`` reads both files with Open3D, runs :func:`compare_open3d` and writes its result
+as JSON (to OUT, else to standard output).
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -222,3 +232,59 @@ def _nearest(targets: NDArray[np.float64], queries: NDArray[np.float64]) -> NDAr
     index.knn_index()
     idx, _ = index.knn_search(o3d.core.Tensor(queries), 1)
     return idx.numpy()[:, 0].astype(np.int64)
+
+
+def _read_open3d(path: str | Path) -> NDArray[np.float64]:
+    """The points (N, 3) of a PCD, PLY or other file Open3D reads, metres as stored."""
+    import open3d as o3d
+
+    points = np.asarray(o3d.io.read_point_cloud(Path(path)).points)
+    if len(points) == 0:
+        raise ValueError(f"{path}: Open3D read no points")
+    return points
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line of the module docstring; exit 0 done, 3 a file Open3D cannot read."""
+    parser = argparse.ArgumentParser(
+        description="the paper's method done plainly with Open3D, on two files"
+    )
+    parser.add_argument("reference")
+    parser.add_argument("comparison")
+    parser.add_argument("--variant", choices=("fpfh", "prior"), default="fpfh")
+    parser.add_argument("--normals", choices=("full", "voxel"), default="full")
+    parser.add_argument("--threshold", type=float, default=0.02, help="Eq. 3 threshold, metres")
+    parser.add_argument("--json", metavar="OUT", help="write the result here (default: stdout)")
+    args = parser.parse_args(argv)
+    t = time.perf_counter()
+    try:
+        reference, comparison = _read_open3d(args.reference), _read_open3d(args.comparison)
+    except ValueError as exc:
+        print(f"baseline_open3d: {exc}", file=sys.stderr)
+        return 3
+    read_s = time.perf_counter() - t
+    params = BaselineParams(threshold_m=args.threshold, normals=args.normals)
+    result = compare_open3d(reference, comparison, params, variant=args.variant)
+    document = {
+        "variant": result.variant,
+        "params": params.model_dump(mode="json"),
+        "n_points": [len(reference), len(comparison)],
+        "read_s": read_s,
+        "timings_s": result.timings_s,
+        "T_reference_comparison": result.T_reference_comparison.tolist(),
+        "fitness": result.fitness,
+        "inlier_rmse_m": result.inlier_rmse_m,
+        "n_flagged": result.n_flagged,
+        "detections": [asdict(d) for d in result.detections],
+        "notes": result.notes,
+    }
+    text = json.dumps(document, indent=2) + "\n"
+    if args.json:
+        Path(args.json).write_text(text, encoding="utf-8")
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -32,6 +32,7 @@ MODULES = (
     "accuracy",
     "families",
     "speed",
+    "scaling",
     "service",
     "stream",
     "alarms",
