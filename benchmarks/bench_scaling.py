@@ -382,7 +382,14 @@ def plot(result: dict[str, Any], path: Path) -> str | None:
     ax_t.loglog(ref_x, lo * ref_x / ref_x[0], ":", color="black", label="b = 1")
     ax_t.set(xlabel="points per scan (M)", ylabel="compare, median s", title="time")
     ax_m.set(xlabel="points per scan (M)", ylabel="MB (VmHWM)", title="memory")
+    from matplotlib.ticker import FixedLocator, LogLocator, NullFormatter, ScalarFormatter
+
     for ax in (ax_t, ax_m):
+        ax.xaxis.set_major_locator(FixedLocator([0.5, 1, 2, 4, 8]))
+        ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        for axis in (ax.xaxis, ax.yaxis):
+            axis.set_major_formatter(ScalarFormatter())
+            axis.set_minor_formatter(NullFormatter())
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(f"TubeWatch compare against size (core {result['core_fingerprint']})")
