@@ -3,8 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from tubewatch.compare.free_space import FreeSpaceParams, build_range_image, free_space_test
+from tubewatch.compare.free_space import (
+    FreeSpaceParams,
+    build_range_image,
+    free_space_test,
+    next_line_x,
+)
 
 AXIS = (0.0, 1.0)
 PARAMS = FreeSpaceParams()
@@ -94,3 +100,30 @@ def test_an_uncertain_axis_widens_the_window_onto_a_surface_beside_the_ray() -> 
         q, np.array([0.02]), 0.003, image, PARAMS, extra_window_rad=np.array([0.03 * 3 / 1.0])
     )
     assert sure[0] and not unsure[0]
+
+
+def test_sparse_lines_vouch_with_a_gap_widened_to_their_spacing() -> None:
+    # Lines 13 cm apart: beyond the 10 cm gap, so nothing is claimed; with the gap widened to
+    # 1.6 spacings (detect.line_gap), the point between them is in free space again, and a
+    # point on the wall still is not.
+    image = image_of(ring_scan(np.arange(0.0, 3.0, 0.13), 1.5))
+    q = query(1.36, 30.0, 1.0)
+    assert not free_space_test(q, np.array([0.02]), 0.003, image, PARAMS)[0][0]
+    wide = PARAMS.model_copy(update={"max_line_gap_m": PARAMS.gap_line_spacings * 0.13})
+    assert free_space_test(q, np.array([0.02]), 0.003, image, wide)[0][0]
+    on_wall = query(1.36, 30.0, 1.5)
+    assert not free_space_test(on_wall, np.array([0.02]), 0.003, image, wide)[0][0]
+
+
+def test_the_next_line_along_x_is_found_in_the_querys_direction() -> None:
+    # Lines at 0, 0.13, 0.26, ...; in a sector where the line at 1.43 has no returns, the next
+    # line there is the one after it.
+    pts = ring_scan(np.arange(0.0, 3.0, 0.13), 1.5)
+    angle = np.degrees(np.arctan2(pts[:, 2] - AXIS[1], pts[:, 1] - AXIS[0]))
+    gone = (np.abs(pts[:, 0] - 1.43) < 1e-6) & (np.abs(angle - 30.0) < 5.0)
+    image = image_of(pts[~gone])
+    queries = np.vstack([query(1.36, 120.0, 1.0), query(1.36, 30.0, 1.0), query(3.0, 30.0, 1.0)])
+    found = next_line_x(queries, image, PARAMS)
+    assert found[0] == pytest.approx(1.43, abs=1e-4)
+    assert found[1] == pytest.approx(1.56, abs=1e-4)
+    assert np.isnan(found[2])  # no line beyond the last

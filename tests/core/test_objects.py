@@ -166,3 +166,36 @@ def test_a_single_sparse_line_is_unconfirmed_unless_it_is_part_of_a_displaced_ob
         **sparse,
     )
     assert [a.kind for a in moved.anomalies] == ["displaced"] and moved.unconfirmed == 0
+
+
+def test_a_group_narrower_than_the_other_scans_sparse_lines_stands_only_if_one_passed_in_it() -> (
+    None
+):
+    # Two lines 11 cm apart of a new object; the other scan's lines 13 cm apart: something
+    # 11-13 cm long could have stood between them unseen, unless one of them passed inside.
+    cmp = np.vstack([_line(6.40), _line(6.51)])
+    changed = np.ones(len(cmp), bool)
+    dev = np.full(len(cmp), 0.05, np.float32)
+    no_ref = np.zeros((0, 3))
+
+    def raised(line_after: np.ndarray | None) -> int:
+        objs = build_anomalies(
+            cmp,
+            dev,
+            group_points(cmp, changed, PARAMS, 4, line_spacing_m=0.11),
+            no_ref,
+            np.zeros(0, np.float32),
+            group_points(no_ref, np.zeros(0, bool), PARAMS, 4),
+            PARAMS,
+            comparison_line_spacing_m=0.11,
+            reference_line_spacing_m=0.13,
+            comparison_min_extent_x_m=0.9 * 0.13,
+            comparison_line_after_m=line_after,
+        )
+        return len(objs.anomalies)
+
+    assert raised(None) == 0
+    assert raised(np.full(len(cmp), 6.56, np.float32)) == 0  # the next line beyond it
+    inside = np.full(len(cmp), 6.56, np.float32)
+    inside[:10] = 6.47  # one of the other scan's lines passed between the two
+    assert raised(inside) == 1

@@ -15,7 +15,10 @@ M3C2 (Lague et al. 2013), LoD95 = 1.96 * (sqrt(s1^2 / n1 + s2^2 / n2) + reg), wi
 spread and count of each scan's local sample and reg the registration error; plus the local
 roughness that is not sensor noise (a depth edge, mixed pixels), which does not average down.
 Testing patch centroids rather than single points keeps a 20 mm threshold clear of 10 mm noise.
-Along the tube the change must hold over the whole of registration's x bound there.
+Along the tube the change must hold over the whole of registration's x bound there. Where the
+other scan's lines lie farther apart than the free-space test's gap limit, the limit widens to
+its spacing, and what is found there must span that spacing along x or have one of the other
+scan's lines pass inside it (:func:`line_gap`; the objects stage applies it to whole groups).
 
 Comparison -> reference finds what appeared or moved in; reference -> comparison what went
 missing or moved out.
@@ -31,7 +34,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 from scipy.spatial import cKDTree
 
-from tubewatch.compare.free_space import FreeSpaceParams, free_space_test, polar
+from tubewatch.compare.free_space import FreeSpaceParams, free_space_test, next_line_x, polar
 from tubewatch.compare.scan_model import ScanModel
 from tubewatch.compare.voxel import VoxelMap, build_voxel_map, voxel_coords
 
@@ -74,7 +77,12 @@ class DirectionResult:
     lod_m: (N,) float32, the tolerance used along the ray.
     min_extent_x_m: B's lines were farther apart than ``FreeSpaceParams.max_line_gap_m``, so
     its free space was taken between lines this far apart or more: a change of A narrower
-    than this along x may be something that stood between B's lines unseen (0: no such limit).
+    than this along x may be something that stood between B's lines unseen (0: no such limit)
+    unless one of B's lines passed inside it.
+    line_after_m: (N,) float32 or None (no limit): B's first line beyond the point along +x,
+    beyond the point's along-track bound, plus that bound again (NaN: none). A group whose
+    extent along x reaches beyond one of its points' value had a line of B pass through it
+    even where registration's x is off by the bound: what B saw there was not this.
     """
 
     deviation_m: NDArray[np.float32]
@@ -82,6 +90,7 @@ class DirectionResult:
     visible_in_other: NDArray[np.bool_]
     lod_m: NDArray[np.float32]
     min_extent_x_m: float = 0.0
+    line_after_m: NDArray[np.float32] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -145,6 +154,12 @@ def detect_direction(
         centroids, tol, bound, image, test, extra_window_rad=extra
     )
     changed_v &= vox_a.counts >= params.min_voxel_points
+    line_after = None
+    if min_extent > 0 and len(centroids):
+        ahead = centroids.copy()
+        ahead[:, 0] += bound
+        after_v = next_line_x(ahead, image, test) + bound
+        line_after = after_v[vox_a.point_voxel].astype(np.float32)
     deviation = _deviation_to_planes(a.points, vox_a, b, params)
     return DirectionResult(
         deviation_m=deviation,
@@ -152,6 +167,7 @@ def detect_direction(
         visible_in_other=visible_v[vox_a.point_voxel],
         lod_m=tol[vox_a.point_voxel].astype(np.float32),
         min_extent_x_m=min_extent,
+        line_after_m=line_after,
     )
 
 

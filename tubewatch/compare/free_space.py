@@ -293,6 +293,33 @@ def free_space_test(
     return changed, visible
 
 
+def next_line_x(
+    queries: NDArray[np.float64], image: RangeImage, params: FreeSpaceParams
+) -> NDArray[np.float64]:
+    """(Q,) the x of B's first line beyond each query's x (Q, 3) along +x, nearest over the
+    base angle window about the query's direction; NaN where B has none."""
+    theta, _ = polar(queries, image.axis_yz_m)
+    n_x, n_a = image.counts.shape
+    qx = queries[:, 0]
+    ix = np.clip(np.floor((qx - image.x0_m) / image.bin_x_m).astype(np.int64), 0, n_x - 1)
+    ia = np.floor((theta + np.pi) / image.bin_angle_rad).astype(np.int64)
+    counts, mean_x = image.counts.ravel(), image.mean_x_m.ravel()
+    next_x = image.next_x.ravel()
+    after = np.minimum(ix + 1, n_x - 1)
+    best = np.full(len(queries), np.nan)
+    base = _base_bins(image, params)
+    for da in range(-base, base + 1):
+        ja = (ia + da) % n_a
+        here = ix * n_a + ja
+        own = (np.take(counts, here) > 0) & (np.take(mean_x, here) > qx)
+        row = np.where(own, ix, np.take(next_x, after * n_a + ja))
+        row = np.where(own | (ix + 1 < n_x), row, n_x)
+        valid = row < n_x
+        x = np.where(valid, np.take(mean_x, np.minimum(row, n_x - 1) * n_a + ja), np.nan)
+        best = np.fmin(best, x)
+    return best
+
+
 def _window_bins(
     queries: NDArray[np.float64],
     image: RangeImage,

@@ -9,6 +9,7 @@ group close to each other are one object that moved: kind "displaced".
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Literal, TypedDict
 
 import numpy as np
@@ -122,6 +123,14 @@ class Grouping:
     labels: NDArray[np.int32]
     n_groups: int
 
+    @cached_property
+    def members(self) -> list[NDArray[np.intp]]:
+        """Per group, the indices of its points in ascending order (one sort for all groups,
+        not a pass over every point per group)."""
+        order = np.argsort(self.labels, kind="stable")
+        bounds = np.searchsorted(self.labels[order], np.arange(self.n_groups + 1))
+        return [order[bounds[g] : bounds[g + 1]] for g in range(self.n_groups)]
+
 
 def group_points(
     points: NDArray[np.floating],
@@ -226,13 +235,16 @@ def _groups_of(
 ) -> list[_Group]:
     """One _Group per group of ``grouping``: its points and their |deviation| (NaN as 0)."""
     return [
-        _Group(
-            kind,
-            points[grouping.labels == g],
-            np.abs(np.nan_to_num(deviation_m[grouping.labels == g], nan=0.0)),
-        )
-        for g in range(grouping.n_groups)
+        _Group(kind, points[idx], np.abs(np.nan_to_num(deviation_m[idx], nan=0.0)))
+        for idx in grouping.members
     ]
+
+
+def _indices(grouping: Grouping, ids: list[int]) -> NDArray[np.intp]:
+    """The points of groups ``ids`` of ``grouping``."""
+    if not ids:
+        return np.zeros(0, np.intp)
+    return np.concatenate([grouping.members[i] for i in ids])
 
 
 def _box_gap(a: _Group, b: _Group) -> float:
@@ -257,6 +269,8 @@ def build_anomalies(
     reference_line_spacing_m: float = 0.0,
     comparison_min_extent_x_m: float = 0.0,
     reference_min_extent_x_m: float = 0.0,
+    comparison_line_after_m: NDArray[np.floating] | None = None,
+    reference_line_after_m: NDArray[np.floating] | None = None,
 ) -> Objects:
     """Anomalies from both directions' groups, with per-point anomaly ids for each cloud.
 
@@ -264,20 +278,25 @@ def build_anomalies(
     belongs to no anomaly. ``in_envelope`` (M,) marks comparison points inside the vehicle
     envelope: an anomaly touching it is critical. ``*_min_extent_x_m``: a group of that
     direction narrower than this along x does not stand alone (the other scan's lines were too
-    sparse to have seen it; see ``DirectionResult.min_extent_x_m``).
+    sparse to have seen it) unless the other scan had a line inside it: ``*_line_after_m``
+    (per point of that cloud; see ``DirectionResult``).
     """
     cmp = np.asarray(comparison_points, dtype=np.float64)
     ref = np.asarray(reference_points, dtype=np.float64)
     appeared = _groups_of("appeared", cmp, comparison_deviation_m, comparison_groups)
     missing = _groups_of("missing", ref, reference_deviation_m, reference_groups)
+    crossed_a = _crossed(appeared, comparison_groups, comparison_line_after_m)
+    crossed_m = _crossed(missing, reference_groups, reference_line_after_m)
 
     # Groups come down to ``min_partner_points``; only those of ``min_points`` stand alone,
     # and with sparse lines only those seen on two lines.
     verdict_a = [
-        _verdict(a, comparison_line_spacing_m, comparison_min_extent_x_m, params) for a in appeared
+        _verdict(a, comparison_line_spacing_m, comparison_min_extent_x_m, c, params)
+        for a, c in zip(appeared, crossed_a, strict=True)
     ]
     verdict_m = [
-        _verdict(m, reference_line_spacing_m, reference_min_extent_x_m, params) for m in missing
+        _verdict(m, reference_line_spacing_m, reference_min_extent_x_m, c, params)
+        for m, c in zip(missing, crossed_m, strict=True)
     ]
     big_a = [v == "stands" for v in verdict_a]
     big_m = [v == "stands" for v in verdict_m]
@@ -337,7 +356,7 @@ def build_anomalies(
         here = a if a is not None else m
         assert here is not None
         centre = here.points.mean(axis=0)
-        in_a = np.isin(comparison_groups.labels, a_ids)
+        in_a = _indices(comparison_groups, a_ids)
         env = bool(a_ids and env_cmp[in_a].any())
         max_dev = float(dev.max()) if len(dev) else 0.0
         disp = None
@@ -346,7 +365,7 @@ def build_anomalies(
             max_dev = max(max_dev, float(np.linalg.norm(disp)))
         aid = len(anomalies)
         cmp_labels[in_a] = aid
-        ref_labels[np.isin(reference_groups.labels, m_ids)] = aid
+        ref_labels[_indices(reference_groups, m_ids)] = aid
         anomalies.append(
             Anomaly(
                 id=aid,
@@ -386,13 +405,27 @@ def build_anomalies(
     return Objects(anomalies, cmp_labels, ref_labels, unconfirmed)
 
 
+def _crossed(
+    groups: list[_Group], grouping: Grouping, line_after_m: NDArray[np.floating] | None
+) -> list[bool]:
+    """Per group: did a line of the other scan pass inside its extent along x (beyond the
+    along-track bound; ``DirectionResult.line_after_m``)?"""
+    if line_after_m is None:
+        return [False] * len(groups)
+    return [
+        bool(np.any(line_after_m[idx] < g.bbox[1][0]))
+        for g, idx in zip(groups, grouping.members, strict=True)
+    ]
+
+
 def _verdict(
-    g: _Group, spacing_m: float, min_extent_x_m: float, params: ObjectParams
+    g: _Group, spacing_m: float, min_extent_x_m: float, crossed: bool, params: ObjectParams
 ) -> Literal["stands", "small", "unconfirmed"]:
     """Whether a group may stand alone as an anomaly: big enough, and where lines are sparse
     seen on two lines. Seen on one sparse line only, the other scan's lines either side are too
     far apart to vouch that nothing was there: unconfirmed, not raised. Likewise a group
-    narrower along x than ``min_extent_x_m`` (the other scan's lines were that far apart)."""
+    narrower along x than ``min_extent_x_m`` (the other scan's lines were that far apart),
+    unless a line of the other scan passed inside it (``crossed``)."""
     if len(g.points) < params.min_points:
         return "small"
     lo, hi = g.bbox
@@ -400,7 +433,7 @@ def _verdict(
     one_line = extent_x < 0.5 * spacing_m
     if one_line and spacing_m > params.single_line_max_spacing_m:
         return "unconfirmed"
-    if extent_x < min_extent_x_m:
+    if extent_x < min_extent_x_m and not crossed:
         return "unconfirmed"
     return "stands"
 

@@ -310,6 +310,8 @@ def _compare(
         reference_line_spacing_m=ref_model.line_spacing_m,
         comparison_min_extent_x_m=changes.comparison.min_extent_x_m,
         reference_min_extent_x_m=changes.reference.min_extent_x_m,
+        comparison_line_after_m=changes.comparison.line_after_m,
+        reference_line_after_m=changes.reference.line_after_m,
     )
     if env_mask is not None:
         objects = add_envelope_intrusions(

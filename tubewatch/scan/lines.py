@@ -32,6 +32,10 @@ every return has an x of its own (measured 0.90-1.0 on simulated and independent
 files: 0.003-0.13)."""
 
 
+_DISTINCT_POINTS = 100_000
+"""Points of the sample whose x values are counted for :data:`LINE_DISTINCT_X_MIN`."""
+
+
 @dataclass(frozen=True)
 class LineStructure:
     """How a scan samples x: spacing_m, the typical distance between scan lines; comb_strength,
@@ -65,7 +69,8 @@ def line_structure(points: NDArray[np.float64]) -> LineStructure:
     """
     pts = _sample(points)
     spacing, strength = _comb(pts)
-    distinct = len(np.unique(pts[:, 0])) / len(pts) if len(pts) else 0.0
+    head = pts[:_DISTINCT_POINTS, 0]  # (the sample's rows are drawn at random already)
+    distinct = len(np.unique(head)) / len(head) if len(head) else 0.0
     return LineStructure(spacing, strength, float(distinct))
 
 
