@@ -57,7 +57,8 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.bench_speed import _rss_mb, _warm_up, pair_params
+from benchmarks.bench_speed import pair_params
+from benchmarks.bench_speed import worker as speed_worker
 from benchmarks.evaluate import (
     SimpleDetection,
     core_fingerprint,
@@ -67,8 +68,7 @@ from benchmarks.evaluate import (
     markdown_table,
     score_run,
 )
-from tubewatch.compare.pipeline import PipelineParams, compare
-from tubewatch.io import read_point_cloud, write_point_cloud
+from tubewatch.io import write_point_cloud
 from tubewatch.simulate import SceneParams, SensorParams, SimulationParams, simulate_pair
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -139,41 +139,12 @@ def sweeps(quick: bool, wanted: Sequence[str] = SWEEPS) -> dict[str, list[Case]]
 
 
 def worker(reference: Path, comparison: Path, repeats: int) -> dict[str, Any]:
-    """Read the pair, warm up on its head, time ``compare`` ``repeats`` times."""
-    fingerprint = core_fingerprint()
-    ref = read_point_cloud(reference)
-    cmp = read_point_cloud(comparison)
-    rss_loaded = _rss_mb()
-    _warm_up("tubewatch", ref, cmp)
-    totals, walls, stages = [], [], []
-    anomalies: list[dict[str, Any]] = []
-    T = np.eye(4)
-    unconfirmed = 0
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        result = compare(ref, cmp, PipelineParams())
-        walls.append(time.perf_counter() - t0)
-        totals.append(result.timings_s["total"])
-        stages.append(dict(result.timings_s))
-        T = result.registration.T_reference_comparison
-        anomalies = [
-            {"kind": a.kind, "bbox_min": list(a.bbox_min), "bbox_max": list(a.bbox_max)}
-            for a in result.anomalies
-        ]
-        unconfirmed = result.unconfirmed_changes
-    return {
-        "n_points": [len(ref), len(cmp)],
-        "repeats": repeats,
-        "total_s": totals,
-        "wall_s": walls,
-        "stages_s": stages,
-        "peak_rss_mb": _rss_mb(),
-        "rss_after_load_mb": rss_loaded,
-        "T_reference_comparison": np.asarray(T).tolist(),
-        "anomalies": anomalies,
-        "unconfirmed_changes": unconfirmed,
-        "core_fingerprint": fingerprint,
-    }
+    """Read the pair, warm up on its head, time ``compare`` ``repeats`` times: bench_speed's
+    worker for TubeWatch, its detections as ``anomalies``."""
+    record = speed_worker("tubewatch", reference, comparison, repeats)
+    record["anomalies"] = record.pop("detections")
+    record["unconfirmed_changes"] = record["extra"]["unconfirmed_changes"]
+    return record
 
 
 def _run_worker(files: dict[str, Path], repeats: int, out: Path) -> dict[str, Any]:

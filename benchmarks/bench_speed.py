@@ -149,6 +149,7 @@ def worker(method: str, reference: Path, comparison: Path, repeats: int) -> dict
             wall = time.perf_counter() - t0
             timings = dict(result.timings_s)
             T = result.registration.T_reference_comparison
+            extra = {"unconfirmed_changes": result.unconfirmed_changes}
             detections = [
                 {"kind": a.kind, "bbox_min": a.bbox_min, "bbox_max": a.bbox_max}
                 for a in result.anomalies
