@@ -26,7 +26,7 @@ from tubewatch.simulate import (
     simulate_pair,
 )
 
-AXIS = ScannerGeometry(axis_yz_m=(0.0, 1.5), source="given")  # the simulator's mount below
+AXIS = ScannerGeometry(axis_yz_m=(0.0, 0.0), source="given")  # at the round wall's centre
 
 
 def arc_lines(spacing_m: float, n_lines: int, seed: int = 0) -> np.ndarray:
@@ -123,7 +123,8 @@ def sparse_pair(changes: tuple[Change, ...], seed: int):  # noqa: ANN201
 
 
 def run(pair) -> list:  # noqa: ANN001
-    geometry = ScannerGeometry(axis_yz_m=(0.0, 1.5), source="given")
+    mount = pair.params.sensor.mount.translation_m  # the simulated scanner's own place
+    geometry = ScannerGeometry(axis_yz_m=(mount[1], mount[2]), source="given")
     result = compare(
         pair.reference,
         pair.comparison,
