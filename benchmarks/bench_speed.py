@@ -70,7 +70,8 @@ BASELINES = {
 }
 """The paper's method (FPFH + RANSAC + ICP, full-resolution normals); encoder prior + ICP; the
 same with Eq. 3 against voxel centroids (see baseline_open3d)."""
-GOAL_S = 1.5
+GOAL_S = {"corridor": 1.5, "tube": 5.0}
+"""Issue 11's goals for ``timings_s["total"]``: the 1.8 M-point corridor, the 6 M-point tube."""
 GOAL_RATIO = 20.0
 
 
@@ -354,9 +355,10 @@ def markdown(pairs: list[dict[str, Any]], cells: list[dict[str, Any]]) -> str:
     ]
     for p in pairs:
         tw = p["methods"]["tubewatch"]["median_s"]
+        goal = GOAL_S.get(p["pair"], GOAL_S["corridor"])
         lines.append(
-            f"- {p['pair']}: TubeWatch {tw:.2f} s (goal <= {GOAL_S} s: "
-            f"{'met' if tw <= GOAL_S else 'NOT met'}); speed-up over FPFH+RANSAC+ICP "
+            f"- {p['pair']}: TubeWatch {tw:.2f} s (goal <= {goal:g} s: "
+            f"{'met' if tw <= goal else 'NOT met'}); speed-up over FPFH+RANSAC+ICP "
             f"{p['speedup_vs_fpfh']:.1f}x (goal >= {GOAL_RATIO:g}x: "
             f"{'met' if p['speedup_vs_fpfh'] >= GOAL_RATIO else 'NOT met'}), over prior+ICP "
             f"{p['speedup_vs_prior']:.1f}x, over the fastest baseline "
