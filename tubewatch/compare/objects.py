@@ -498,8 +498,7 @@ def add_envelope_intrusions(
     labels = objects.comparison_labels.copy()
     groups = group_points(cmp, in_envelope & (labels < 0), params)
     out = list(objects.anomalies)
-    for g in range(groups.n_groups):
-        sel = groups.labels == g
+    for sel in groups.members:
         pts = cmp[sel]
         centre = pts.mean(axis=0)
         dev = np.abs(np.nan_to_num(np.asarray(comparison_deviation_m)[sel], nan=0.0))
@@ -516,10 +515,10 @@ def add_envelope_intrusions(
                 chainage_m=chainage_origin_m + float(centre[0]),
                 max_deviation_m=float(dev.max()),
                 mean_deviation_m=float(dev.mean()),
-                n_points=int(sel.sum()),
+                n_points=len(sel),
                 severity=_severity(0.0, hi - lo, True, params),
                 in_envelope=True,
-                n_points_comparison=int(sel.sum()),
+                n_points_comparison=len(sel),
             )
         )
     return Objects(out, labels, objects.reference_labels, objects.unconfirmed)
