@@ -69,7 +69,9 @@ def line_structure(points: NDArray[np.float64]) -> LineStructure:
     """
     pts = _sample(points)
     spacing, strength = _comb(pts)
-    head = pts[:_DISTINCT_POINTS, 0]  # (the sample's rows are drawn at random already)
+    # A random draw above 600,000 points; below, the first points in firing order (consecutive
+    # returns of a moving scanner have x values of their own just the same).
+    head = pts[:_DISTINCT_POINTS, 0]
     distinct = len(np.unique(head)) / len(head) if len(head) else 0.0
     return LineStructure(spacing, strength, float(distinct))
 
