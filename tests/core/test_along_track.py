@@ -74,3 +74,95 @@ def test_unresolved_terms_keep_their_doubt_away_from_the_fixtures() -> None:
     near = fit.x_bound_at(np.array([[7.5, 1.1, 1.5]]))[0]
     far = fit.x_bound_at(np.array([[7.5, -1.1, 0.1]]))[0]
     assert far > 2 * near
+
+
+# A round tube seen on helical lines: the mover advances one line spacing per rotation, so a
+# line's x grows with the beam angle, and across a rib round three quarters of the tube one
+# line's points spread over three quarters of a spacing: the lines run into one another.
+RADIUS, SPACING = 1.75, 0.017
+RIBS_X = (1.0, 2.4, 3.8, 5.2)
+
+
+def helical_tube(
+    shift_m: float, phase: float, tilt_per_m: float = 0.0, ribs_x: tuple[float, ...] = RIBS_X
+) -> np.ndarray:
+    """Points of a 6.5 m tube (axis at y 0, z 1.75, the scanner on it) with ribs 22 cm wide
+    round all but its floor (15 cm deep), on helical lines; the cloud's x is the scene's plus
+    ``shift_m`` plus ``tilt_per_m`` times y (a yawed mount)."""
+    theta = np.deg2rad(np.arange(0.0, 360.0, 0.5))
+    starts = np.arange(phase * SPACING, 6.5, SPACING)
+    line_x = starts[:, None] + SPACING * theta[None, :] / (2 * np.pi)
+    t = np.broadcast_to(theta, line_x.shape)
+    x = line_x.ravel()
+    tt = t.ravel()
+    up = np.sin(tt) > -0.7
+    on_rib = np.zeros(len(x), dtype=bool)
+    for x0 in ribs_x:
+        on_rib |= (x >= x0) & (x < x0 + 0.22) & up
+    r = np.where(on_rib, RADIUS - 0.15, RADIUS)
+    y, z = r * np.cos(tt), RADIUS + r * np.sin(tt)
+    return np.column_stack([x + shift_m + tilt_per_m * y, y, z])
+
+
+def test_ribs_round_the_tube_are_measured_on_helical_lines() -> None:
+    from tubewatch.compare.register.along_track import fit_along_track, measure_shifts
+
+    ref = helical_tube(0.0, 0.0)
+    # The comparison's encoder reads 12 mm long and its mount is yawed 0.2 degrees (3.5 mm of
+    # x per metre of y); its lines fall between the reference's.
+    cmp = helical_tube(0.012, 0.45, tilt_per_m=np.tan(np.deg2rad(0.2)))
+    spacing = {"reference_line_spacing_m": SPACING, "comparison_line_spacing_m": SPACING}
+    found = measure_shifts(ref, cmp, PARAMS, **spacing)
+    # Every rib measured (the ribs' pieces together count as one each), each piece's interval
+    # holding the true shift there: reference = comparison + shift.
+    assert round(sum(1.0 / m.tiles for m in found)) == len(RIBS_X)
+    assert all(m.tiles > 1 for m in found)
+    true = -0.012 - np.tan(np.deg2rad(0.2)) * np.array([m.y_m for m in found])
+    lo, hi = np.array([m.lo_m for m in found]), np.array([m.hi_m for m in found])
+    assert np.all((lo <= true) & (true <= hi))
+    fit = fit_along_track(ref, cmp, PARAMS, **spacing)
+    assert fit.fixed and fit.n_measurements == len(RIBS_X)
+    probe = np.array([[x0 + 0.11, y, 2.5] for x0 in RIBS_X for y in (-1.4, 0.0, 1.4)])
+    est = np.column_stack([np.ones(len(probe)), probe - fit.centre]) @ fit.coefficients
+    want = -0.012 - np.tan(np.deg2rad(0.2)) * probe[:, 1]
+    assert np.all(np.abs(est - want) <= fit.x_bound_at(probe))
+
+
+def test_one_rib_in_many_pieces_does_not_fix_x_alone() -> None:
+    from tubewatch.compare.register.along_track import fit_along_track
+
+    fit = fit_along_track(
+        helical_tube(0.0, 0.0, ribs_x=RIBS_X[:1]),
+        helical_tube(0.012, 0.45, ribs_x=RIBS_X[:1]),
+        PARAMS,
+        reference_line_spacing_m=SPACING,
+        comparison_line_spacing_m=SPACING,
+    )
+    assert not fit.fixed and fit.n_measurements == 1
+    assert "fewer than 3" in fit.notes[-1]
+
+
+def test_a_few_tight_wrong_fixtures_widen_the_bound_where_they_carry_the_fit() -> None:
+    """Ribs up a wall, each in four tiles with wide intervals, show the mount's pitch (x
+    shifts 10 mm per metre of height); two small fixtures near the top hold tight intervals
+    that are wrong by 20 mm (a fixture cut up differently in the two scans). They pull the fit;
+    the bound reported above them, where nothing else constrains it, must still hold the truth
+    (the fit's own covariance alone did not: it trusts the tight intervals)."""
+    pitch = -0.010
+
+    def shift(z: float) -> float:
+        return pitch * (z - 1.0)
+
+    ms = []
+    for k, x in enumerate(np.arange(0.8, 19.0, 2.3)):
+        for z in (0.3, 0.8, 1.3, 1.8):
+            s = shift(z) + 0.004 * np.sin(7 * x + z)  # where in its interval the truth lies
+            ms.append(Measurement(x, 0.99, z, s - 0.015, s + 0.015, 0.005, 4, k))
+    for k, x in ((100, 3.1), (101, 12.4)):
+        s = shift(2.1) + 0.020
+        ms.append(Measurement(x, 0.99, 2.1, s - 0.004, s + 0.004, 0.005, 1, k))
+    fit = fit_shifts(ms, PARAMS)
+    assert fit.fixed
+    probe = np.array([[x, 0.99, 2.9] for x in (3.2, 5.5, 12.4)])
+    est = np.column_stack([np.ones(len(probe)), probe - fit.centre]) @ fit.coefficients
+    assert np.all(np.abs(est - shift(2.9)) <= fit.x_bound_at(probe))

@@ -8,16 +8,20 @@ spacing, so each fixture allows an interval of shifts (:func:`measure_shifts`), 
 
     shift(x, y, z) = offset + scale * (x - xc) + shear_y * (y - yc) + shear_z * (z - zc)
 
-is fitted to the fixtures that agree (a moved fixture does not), each weighed by its interval,
-with the mover's tolerances as priors (:func:`fit_shifts`). Its covariance gives x's
-uncertainty at every point: small at the fixtures, large where the fixtures leave a term open
-(all of them at one height: no pitch). Detection takes ``bound_sigmas`` of it as its along-track
+is fitted to the fixtures that agree (a moved fixture does not), each weighed by its interval
+(none much tighter than the typical one), with the mover's tolerances as priors
+(:func:`fit_shifts`). A fixture across which the reference's lines cannot be told apart (a
+rib round a tube on helical lines) is measured in tiles of its cross-section, which together
+weigh as one fixture. Its covariance, plus a delete-one-fixture jackknife of the fit (how
+much it rests on single fixtures), gives x's uncertainty at every point: small at the
+fixtures, large where the fixtures leave a term open (all of them at one height: no pitch).
+Detection takes ``bound_sigmas`` of it as its along-track
 tolerance. Without enough fixtures x keeps the encoder's value, and the tolerance says so.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from itertools import combinations
 from math import comb
 
@@ -46,6 +50,11 @@ class AlongTrackParams(BaseModel):
     min_cell_points: int = 3
     """A fixture fills its cross-section cells: fewer points in a cell within 5 cm along x are
     noise off a wall."""
+    tile_m: float = 0.25
+    """A fixture is measured in cross-section tiles this wide: a scan line is a helix (the mover
+    advances one line spacing per rotation) and a yawed or pitched mount tilts it, so across a
+    rib round the tube one line's x spreads over most of a spacing and the lines cannot be told
+    apart; across a tile they can. The tiles also see the mount's shears."""
     edge_margin_m: float = 0.002
     """Each fixture's interval is widened by this and a quarter line spacing: a line grazing a
     fixture's end may or may not return from it (beam footprint, mixed pixels)."""
@@ -75,12 +84,19 @@ class Measurement:
     hi_m: float
     margin_m: float = 0.0
     """How much of each side of [lo_m, hi_m] is safety margin, not the lines' evidence."""
+    tiles: int = 1
+    """Pieces of the cross-section its fixture was measured in, this one among them: they
+    share the fixture's lines, so together they weigh as one fixture (:attr:`sigma_m`, and one
+    vote in the consensus)."""
+    fixture: int = -1
+    """Which fixture of the reference it belongs to (-1: not said; then it stands alone)."""
 
     @property
     def sigma_m(self) -> float:
         """1-sigma error of the middle shift, as if uniform over the whole interval (margin
-        included: a line misread at an end is what the margin is for)."""
-        sigma: float = (self.hi_m - self.lo_m) / np.sqrt(12.0)
+        included: a line misread at an end is what the margin is for), times the square root
+        of ``tiles`` (the pieces of one fixture are one fixture's evidence)."""
+        sigma: float = (self.hi_m - self.lo_m) / np.sqrt(12.0) * np.sqrt(self.tiles)
         return sigma
 
     @property
@@ -460,29 +476,86 @@ def shifts_of_structure(
         x0, x1 = float(P[:, 0].min()), float(P[:, 0].max())
         if x1 - x0 > 2 * params.window_m:
             continue  # a tray seen end to end: no end of it within reach
-        # Both scans' structure in the fixture's cells and their neighbours (the fit across the
-        # tube is good to millimetres, not to cell boundaries), gathered alike for both.
+        # Both scans' structure in the fixture's cells and their neighbours (the fit across
+        # the tube is good to millimetres, not to cell boundaries), gathered alike for both.
         own = np.unique(np.floor(P[:, 1:] / cell).astype(np.int64), axis=0)
         window = (x0 - params.search_m, x1 + params.search_m)
         Pr = _in_footprint(R_sorted, ryz, own, window)
         Q = _in_footprint(C_sorted, cyz, own, window)
-        if len(Pr) < 12 or len(Q) < 12:
+        # Whole where the reference's lines on it are told apart; else in tiles from the
+        # fixture's own corner, each with both scans' structure over it and a cell beyond.
+        # The choice rests on the reference alone, so it is the same at every step.
+        if _resolved(P[:, 0], s_r):
+            whole = _measure_piece(P, Pr, Q, s_r, s_c, margin)
+            if whole is not None:
+                out.append(replace(whole, fixture=k))
             continue
-        lr = _line_positions(P[:, 0], s_r)
-        lc = _run_near(
-            _line_positions(Q[:, 0], s_c), s_c, lr[0] if len(lr) else x0, lr[-1] if len(lr) else x1
-        )
-        if len(lr) < 1 or len(lc) < 1 or abs((lc[-1] - lc[0]) - (lr[-1] - lr[0])) > s_r + s_c:
+        corner = P[:, 1:].min(axis=0)
+        tile = np.floor((P[:, 1:] - corner) / params.tile_m).astype(np.int64)
+        keys, tile_of = np.unique(tile, axis=0, return_inverse=True)
+        if len(keys) == 1:
             continue
-        lo = max(lr[0] - lc[0] - s_r, lr[-1] - lc[-1] - s_c) - margin
-        hi = min(lr[0] - lc[0] + s_c, lr[-1] - lc[-1] + s_r) + margin
-        if not lo <= hi:
-            continue  # the ends disagree: the fixture changed, or was seen differently
-        c = Pr.mean(axis=0)
-        out.append(
-            Measurement(float(0.5 * (lr[0] + lr[-1])), float(c[1]), float(c[2]), lo, hi, margin)
-        )
+        tile_of = tile_of.ravel()
+        found = []
+        for t, key in enumerate(keys):
+            lo_yz = corner + key * params.tile_m - cell
+            box = (lo_yz, lo_yz + params.tile_m + 2 * cell)
+            m = _measure_piece(
+                P[tile_of == t], _in_box(Pr, *box), _in_box(Q, *box), s_r, s_c, margin
+            )
+            if m is not None:
+                found.append(m)
+        out.extend(replace(m, tiles=len(found), fixture=k) for m in found)
     return out
+
+
+def _in_box(
+    points: NDArray[np.float64], lo_yz: NDArray[np.float64], hi_yz: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Points (K, 3) whose y and z lie in [lo_yz, hi_yz)."""
+    yz = points[:, 1:]
+    return points[np.all((yz >= lo_yz) & (yz < hi_yz), axis=1)]
+
+
+_RESOLVED = 0.7
+"""A piece's lines are told apart when at least this share of those its extent along x holds
+are found."""
+
+
+def _resolved(
+    x: NDArray[np.float64], spacing_m: float, lines: NDArray[np.float64] | None = None
+) -> bool:
+    """Whether the lines among points at x (K,) are told apart (``lines``: their
+    :func:`_line_positions`, when the caller has them)."""
+    found = _line_positions(x, spacing_m) if lines is None else lines
+    extent = float(x.max() - x.min()) if len(x) else 0.0
+    return bool(len(found) >= max(1.0, _RESOLVED * (extent / spacing_m + 1)))
+
+
+def _measure_piece(
+    P: NDArray[np.float64],
+    Pr: NDArray[np.float64],
+    Q: NDArray[np.float64],
+    s_r: float,
+    s_c: float,
+    margin: float,
+) -> Measurement | None:
+    """The shifts one piece of a fixture allows (None: it allows no measurement): P (K, 3)
+    its reference points; Pr, Q both scans' structure over it (and about it, along x)."""
+    if len(P) < 12 or len(Pr) < 12 or len(Q) < 12:
+        return None
+    lr = _line_positions(P[:, 0], s_r)
+    if not _resolved(P[:, 0], s_r, lr):
+        return None  # the lines run into one another here (see ``tile_m``)
+    lc = _run_near(_line_positions(Q[:, 0], s_c), s_c, lr[0], lr[-1])
+    if len(lc) < 1 or abs((lc[-1] - lc[0]) - (lr[-1] - lr[0])) > s_r + s_c:
+        return None
+    lo = max(lr[0] - lc[0] - s_r, lr[-1] - lc[-1] - s_c) - margin
+    hi = min(lr[0] - lc[0] + s_c, lr[-1] - lc[-1] + s_r) + margin
+    if not lo <= hi:
+        return None  # the ends disagree: the fixture changed, or was seen differently
+    c = Pr.mean(axis=0)
+    return Measurement(float(0.5 * (lr[0] + lr[-1])), float(c[1]), float(c[2]), lo, hi, margin)
 
 
 def fit_shifts(measurements: list[Measurement], params: AlongTrackParams) -> AlongTrackFit:
@@ -492,8 +565,10 @@ def fit_shifts(measurements: list[Measurement], params: AlongTrackParams) -> Alo
     the weighted least-squares fit of all four terms on them, each fixture weighed by its
     interval (uniform within it), the mover's tolerances acting as Gaussian priors so that
     terms the fixtures do not resolve stay near zero and keep their doubt. The covariance is
-    scaled by how the agreeing fixtures scatter against their intervals."""
-    n = len(measurements)
+    scaled by how the agreeing fixtures scatter against their intervals. Counts are of
+    fixtures: the pieces of one (:attr:`Measurement.tiles`) make one together."""
+    vote = np.array([1.0 / m.tiles for m in measurements], dtype=np.float64)
+    n = round(float(vote.sum()))
     unfixed = AlongTrackFit(
         np.zeros(4),
         np.zeros(3),
@@ -504,7 +579,7 @@ def fit_shifts(measurements: list[Measurement], params: AlongTrackParams) -> Alo
         params.unfixed_sigma_m,
         params.bound_sigmas,
     )
-    if n < params.min_measurements:
+    if n < params.min_measurements or len(measurements) < params.min_measurements:
         return _note(
             unfixed,
             f"along-track: {n} fixtures seen in both scans, fewer than "
@@ -512,15 +587,19 @@ def fit_shifts(measurements: list[Measurement], params: AlongTrackParams) -> Alo
         )
     pos = np.array([[m.x_m, m.y_m, m.z_m] for m in measurements])
     s = np.array([m.shift_m for m in measurements])
-    err = np.maximum(np.array([m.sigma_m for m in measurements]), 1e-3)
+    # No interval counts as much tighter than the typical one: an interval comes out narrow
+    # where the two scans' ends of a fixture disagree as often as where the lines fell
+    # luckily (a fixture cut up differently in the two scans).
+    sigma = np.array([m.sigma_m for m in measurements])
+    err = np.maximum(sigma, max(_TIGHTEST * float(np.median(sigma)), 1e-3))
     centre = pos.mean(axis=0)
-    X = np.column_stack([np.ones(n), pos - centre])
+    X = np.column_stack([np.ones(len(pos)), pos - centre])
     prior = np.array(
         [params.prior_offset_m, params.prior_scale, params.prior_shear, params.prior_shear]
     )
     inl = _consensus(pos, measurements, centre, params)
     for _ in range(3):
-        if inl.sum() < params.min_measurements:
+        if float(vote[inl].sum()) < params.min_measurements - 1e-9:
             return _note(
                 unfixed,
                 f"along-track: {n} fixtures seen in both scans, no {params.min_measurements} "
@@ -536,20 +615,70 @@ def fit_shifts(measurements: list[Measurement], params: AlongTrackParams) -> Alo
         inl = again
     dof = max(int(inl.sum()) - 1, 1)
     chi2 = float(np.sum(res[inl] ** 2 / err[inl] ** 2) / dof)
-    # Fixtures that agree better than their intervals say earn a smaller uncertainty, by at
-    # most half.
-    cov = max(chi2, 0.25) * np.linalg.inv(H)
+    # Fixtures that scatter more than their intervals say widen the uncertainty; none earns a
+    # smaller one by agreeing better: the pieces of one fixture share its lines, and agree for
+    # that reason alone.
+    # How much the estimate rests on single fixtures adds to it (:func:`_jackknife`).
+    cov = max(chi2, 1.0) * np.linalg.inv(H) + _jackknife(
+        X, s, 1.0 / err**2, inl, np.diag(1.0 / prior**2), _groups(measurements)
+    )
+    agreeing = round(float(vote[inl].sum()))
     fit = AlongTrackFit(
-        beta, centre, cov, True, n, int(inl.sum()), params.unfixed_sigma_m, params.bound_sigmas
+        beta, centre, cov, True, n, agreeing, params.unfixed_sigma_m, params.bound_sigmas
     )
     at_fixtures = float(np.median(fit.sigma_x_at(pos[inl])))
     note = (
-        f"along-track: {int(inl.sum())} of {n} fixtures agree; offset {beta[0] * 1000:+.1f} mm, "
+        f"along-track: {agreeing} of {n} fixtures agree ({int(inl.sum())} of "
+        f"{len(measurements)} pieces); offset {beta[0] * 1000:+.1f} mm, "
         f"scale {beta[1] * 1e3:+.3f} per mille, shear y {beta[2] * 1e3:+.2f}, z "
         f"{beta[3] * 1e3:+.2f} mm per m; x to {at_fixtures * 1000:.1f} mm (1 sigma) at the "
         "fixtures"
     )
     return _note(fit, note)
+
+
+_TIGHTEST = 0.5
+"""Least 1-sigma error of a fixture's shift, as a share of the median over the fixtures."""
+
+
+def _groups(measurements: list[Measurement]) -> NDArray[np.int64]:
+    """(M,) a group per fixture: measurements of one fixture share it, the rest stand alone."""
+    ids = np.array([m.fixture for m in measurements], dtype=np.int64)
+    alone = ids < 0
+    ids[alone] = ids.max(initial=0) + 1 + np.arange(int(alone.sum()))
+    return ids
+
+
+def _jackknife(
+    X: NDArray[np.float64],
+    s: NDArray[np.float64],
+    w: NDArray[np.float64],
+    inl: NDArray[np.bool_],
+    prior_information: NDArray[np.float64],
+    groups: NDArray[np.int64],
+) -> NDArray[np.float64]:
+    """Delete-one-fixture jackknife covariance (4, 4) of the weighted fit (design X (M, 4),
+    shifts s (M,), weights w (M,), the priors' information (4, 4)) on the inliers: how
+    much the estimate rests on single fixtures. A few tight intervals that are wrong (a
+    fixture cut up differently in the two scans) can carry a term the others hardly
+    constrain; the fit's own covariance cannot see that, this can."""
+    rows = np.flatnonzero(inl)
+    ids = np.unique(groups[rows])
+    g = len(ids)
+    if g < 3:
+        return np.zeros((4, 4))
+    A = X[rows] * w[rows, None]
+    H = A.T @ X[rows] + prior_information
+    b_full = A.T @ s[rows]
+    betas = []
+    for i in ids:
+        out = groups[rows] == i
+        H_i = H - A[out].T @ X[rows][out]
+        betas.append(np.linalg.solve(H_i, b_full - A[out].T @ s[rows][out]))
+    B = np.array(betas)
+    d = B - B.mean(axis=0)
+    cov: NDArray[np.float64] = (g - 1) / g * (d.T @ d)
+    return cov
 
 
 def _note(fit: AlongTrackFit, text: str) -> AlongTrackFit:
@@ -567,6 +696,7 @@ def _consensus(
     proposes a model (at most 2000, drawn with fixed seeds beyond that)."""
     s = np.array([m.shift_m for m in measurements])
     tol = np.array([m.half_width_m for m in measurements]) + params.inlier_m
+    vote = 1.0 / np.array([m.tiles for m in measurements], dtype=np.float64)
     n = len(s)
     terms = [0]
     if np.ptp(pos[:, 0]) >= params.window_m:
@@ -576,23 +706,32 @@ def _consensus(
             terms.append(j)
     X = np.column_stack([np.ones(n), pos - centre])[:, terms]
     best = np.zeros(n, dtype=bool)
-    best_err = np.inf
+    best_votes, best_err = 0.0, np.inf
     for k in range(1, len(terms) + 1):
-        cols = list(range(k))
-        subsets = (
+        subsets = np.array(
             list(combinations(range(n), k))
             if comb(n, k) <= 2000
-            else [tuple(np.random.default_rng(i).choice(n, k, replace=False)) for i in range(2000)]
-        )
-        for sub in subsets:
-            A = X[np.ix_(list(sub), cols)]
-            if np.linalg.matrix_rank(A) < k:
-                continue
-            r = np.abs(s - X[:, cols] @ np.linalg.solve(A, s[list(sub)]))
-            agree = r <= tol
-            err = float(np.sum(np.minimum(r / tol, 1.0)))
-            if agree.sum() > best.sum() or (agree.sum() == best.sum() and err < best_err):
-                best, best_err = agree, err
+            else [np.random.default_rng(i).choice(n, k, replace=False) for i in range(2000)],
+            dtype=np.intp,
+        ).reshape(-1, k)
+        # Every subset's model at once: (S, k, k) systems, (S, n) residuals.
+        A = X[subsets][:, :, :k]
+        full = np.linalg.matrix_rank(A) == k
+        if not full.any():
+            continue
+        A, sub = A[full], subsets[full]
+        beta = np.linalg.solve(A, s[sub][:, :, None])[:, :, 0]
+        r = np.abs(s[None, :] - beta @ X[:, :k].T)
+        agree = r <= tol[None, :]
+        votes = agree.astype(np.float64) @ vote
+        err = np.minimum(r / tol[None, :], 1.0).sum(axis=1)
+        # The most votes, then the least error, then the first subset.
+        top = votes >= votes.max() - 1e-9
+        i = int(np.flatnonzero(top)[np.argmin(err[top])])
+        if votes[i] > best_votes + 1e-9 or (
+            abs(votes[i] - best_votes) <= 1e-9 and err[i] < best_err
+        ):
+            best, best_votes, best_err = agree[i], float(votes[i]), float(err[i])
     return best
 
 
