@@ -152,26 +152,3 @@ def test_too_few_points_is_a_clear_error() -> None:
     tiny = PointCloud(np.zeros((10, 3), np.float32))
     with pytest.raises(ValueError, match="too few finite points"):
         register(tiny, tiny)
-
-
-def test_the_misalignment_estimate_does_not_grow_with_noise() -> None:
-    """systematic_rms: 15 mm noise alone reads as well under a millimetre, a 5 mm shift across
-    the walls reads as that shift on the walls, whatever sign each plane's normal has."""
-    from tubewatch.compare.register.icp import systematic_rms
-
-    rng = np.random.default_rng(3)
-    n = 60_000
-    x = rng.uniform(0, 15, n)
-    face = rng.integers(0, 3, n)  # floor, left wall, right wall
-    pts = np.column_stack(
-        [x, np.choose(face, [rng.uniform(-1, 1, n), -1.1, 1.1]), np.where(face == 0, 0.0, 1.2)]
-    )
-    normals = np.zeros((n, 3))
-    normals[face == 0, 2] = 1.0
-    normals[face > 0, 1] = 1.0
-    normals *= rng.choice([-1.0, 1.0], n)[:, None]  # a fitted normal has no sign of its own
-    noise = rng.normal(0, 0.015, n)
-    assert systematic_rms(pts, normals, noise) < 0.001
-    shifted = noise + 0.005 * normals[:, 1]  # the comparison 5 mm along y
-    walls = np.mean(face > 0)
-    assert abs(systematic_rms(pts, normals, shifted) - 0.005 * np.sqrt(walls)) < 0.0008

@@ -34,12 +34,7 @@ from tubewatch.compare.register.along_track import (
     shifts_of_structure,
 )
 from tubewatch.compare.register.global_init import fpfh_ransac
-from tubewatch.compare.register.icp import (
-    apply_transform,
-    plane_residuals,
-    robust_icp,
-    systematic_rms,
-)
+from tubewatch.compare.register.icp import apply_transform, residual_rms, robust_icp
 from tubewatch.compare.voxel import VoxelMap, build_voxel_map, fit_planes
 from tubewatch.scan.lines import (
     LineStructure,
@@ -304,22 +299,20 @@ def register(
             degenerate = tuple(sorted({*degenerate, "x"}))
 
     # 3. How well stable structure agrees: RMS point-to-plane residual of 5 cm patch centroids
-    # (sensor noise averaged down; changes trimmed as outliers), and the part of it that is
-    # misalignment: what neighbouring patches facing the same way share (systematic_rms).
+    # (sensor noise averaged down; changes trimmed as outliers).
     cmp_patches = build_voxel_map(cmp, params.voxel_size_m)
     full = cmp_patches.counts >= 5
-    well = np.flatnonzero(planes.well_defined)
-    moved = apply_transform(T, cmp_patches.means[full])
-    r, rows, plane = plane_residuals(
-        planes.centres[well],
-        planes.normals[well],
-        moved,
+    rmse, n_in = residual_rms(
+        planes.centres[planes.well_defined],
+        planes.normals[planes.well_defined],
+        apply_transform(T, cmp_patches.means[full]),
         params.final_correspondence_m,
         planes.well_defined_tree(),
     )
-    rmse = float(np.sqrt(np.mean(r**2))) if len(r) else float("nan")
-    n_in = len(r)
-    alignment_error = systematic_rms(moved[rows], planes.normals[well][plane], r)
+    # What of that RMS is misalignment: remove the noise a patch centroid keeps (sigma^2 / n).
+    sigma = float(np.median(planes.sigma_m[planes.well_defined]))
+    noise_var = float(np.mean(sigma**2 / cmp_patches.counts[full])) if full.any() else 0.0
+    alignment_error = float(np.sqrt(max(rmse**2 - noise_var, 0.0))) if np.isfinite(rmse) else rmse
     along_sigma = float("nan")
     if fit is not None:
         sample = apply_transform(T, cmp_ds[:: max(1, len(cmp_ds) // 5000)])

@@ -221,61 +221,23 @@ def _solve_with_degeneracy(
     return delta, tuple(sorted(names))
 
 
-def plane_residuals(
+def residual_rms(
     target: NDArray[np.float64],
     normals: NDArray[np.float64],
     moved: NDArray[np.float64],
     gate_m: float,
     tree: cKDTree | None = None,
-) -> tuple[NDArray[np.float64], NDArray[np.intp], NDArray[np.intp]]:
-    """Signed point-to-plane residuals (K,) of the inliers among ``moved`` (M, 3) against the
-    nearest of the planes ``target``, ``normals`` (P, 3) within ``gate_m``; the rows (K,) of
-    ``moved`` they belong to and the planes (K,) they were measured to. Inliers: stable
-    structure, not the changes (3 robust sigmas). ``tree``: a KD-tree of ``target`` when the
-    caller has one."""
+) -> tuple[float, int]:
+    """RMS point-to-plane residual (and inlier count) of ``moved`` (M, 3) against the nearest
+    of the planes ``target``, ``normals`` (K, 3) within ``gate_m``; ``tree``: a KD-tree of
+    ``target`` when the caller has one."""
     tree = cKDTree(target) if tree is None else tree
     dist, idx = tree.query(moved, k=1, distance_upper_bound=gate_m, workers=-1)
-    rows = np.flatnonzero(np.isfinite(dist))
-    if len(rows) == 0:
-        return np.zeros(0), rows, rows
-    plane = idx[rows]
-    r = np.einsum("ij,ij->i", normals[plane], moved[rows] - target[plane])
+    ok = np.isfinite(dist)
+    if not ok.any():
+        return float("nan"), 0
+    r = np.einsum("ij,ij->i", normals[idx[ok]], moved[ok] - target[idx[ok]])
+    # Inliers: stable structure, not the changes (3 robust sigmas).
     mad = 1.4826 * np.median(np.abs(r - np.median(r)))
     inl = np.abs(r) <= max(3 * mad, 1e-4)
-    return r[inl], rows[inl], plane[inl]
-
-
-def systematic_rms(
-    points: NDArray[np.float64],
-    normals: NDArray[np.float64],
-    residuals: NDArray[np.float64],
-    cell_m: float = 0.5,
-    min_count: int = 10,
-) -> float:
-    """The part of point-to-plane residuals (K,) at points (K, 3) to planes of normals (K, 3)
-    that is shared by neighbours facing the same way: misalignment, not noise (NaN: too few).
-
-    Residuals are grouped by cells of ``cell_m`` and by the normal's main axis, sign made
-    canonical (a plane's normal has no sign of its own; a shift shows with one sign on every
-    surface facing one way). Each group's mean squared, less its noise (variance over count),
-    weighted by count: sensor noise averages out of a group of hundreds, a misalignment does
-    not, so this does not grow with the noise the way the plain RMS less a noise estimate
-    does."""
-    if len(residuals) == 0:
-        return float("nan")
-    main = np.argmax(np.abs(normals), axis=1)
-    sign = np.sign(normals[np.arange(len(normals)), main])
-    r = residuals * np.where(sign == 0, 1.0, sign)
-    cell = np.floor(points / cell_m).astype(np.int64)
-    key = np.column_stack([cell, main])
-    _, group, n = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    group = group.ravel()
-    s1 = np.bincount(group, weights=r)
-    s2 = np.bincount(group, weights=r * r)
-    use = n >= min_count
-    if not use.any():
-        return float("nan")
-    mean = s1[use] / n[use]
-    var = np.maximum(s2[use] / n[use] - mean**2, 0.0)
-    shared = np.maximum(mean**2 - var / (n[use] - 1), 0.0)
-    return float(np.sqrt(np.sum(n[use] * shared) / np.sum(n[use])))
+    return float(np.sqrt(np.mean(r[inl] ** 2))), int(inl.sum())
