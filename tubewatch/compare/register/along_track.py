@@ -476,24 +476,27 @@ def shifts_of_structure(
         x0, x1 = float(P[:, 0].min()), float(P[:, 0].max())
         if x1 - x0 > 2 * params.window_m:
             continue  # a tray seen end to end: no end of it within reach
+        # Whole where the reference's lines on it are told apart; else in tiles from the
+        # fixture's own corner, each with both scans' structure over it and a cell beyond.
+        # The choice rests on the reference alone, so it is the same at every step.
+        lines = _line_positions(P[:, 0], s_r)
+        whole = _resolved(P[:, 0], s_r, lines)
+        if not whole:
+            corner = P[:, 1:].min(axis=0)
+            tile = np.floor((P[:, 1:] - corner) / params.tile_m).astype(np.int64)
+            keys, tile_of = np.unique(tile, axis=0, return_inverse=True)
+            if len(keys) == 1:
+                continue
         # Both scans' structure in the fixture's cells and their neighbours (the fit across
         # the tube is good to millimetres, not to cell boundaries), gathered alike for both.
         own = np.unique(np.floor(P[:, 1:] / cell).astype(np.int64), axis=0)
         window = (x0 - params.search_m, x1 + params.search_m)
         Pr = _in_footprint(R_sorted, ryz, own, window)
         Q = _in_footprint(C_sorted, cyz, own, window)
-        # Whole where the reference's lines on it are told apart; else in tiles from the
-        # fixture's own corner, each with both scans' structure over it and a cell beyond.
-        # The choice rests on the reference alone, so it is the same at every step.
-        if _resolved(P[:, 0], s_r):
-            whole = _measure_piece(P, Pr, Q, s_r, s_c, margin)
-            if whole is not None:
-                out.append(replace(whole, fixture=k))
-            continue
-        corner = P[:, 1:].min(axis=0)
-        tile = np.floor((P[:, 1:] - corner) / params.tile_m).astype(np.int64)
-        keys, tile_of = np.unique(tile, axis=0, return_inverse=True)
-        if len(keys) == 1:
+        if whole:
+            m = _measure_piece(P, Pr, Q, s_r, s_c, margin, lines)
+            if m is not None:
+                out.append(replace(m, fixture=k))
             continue
         tile_of = tile_of.ravel()
         found = []
@@ -539,12 +542,14 @@ def _measure_piece(
     s_r: float,
     s_c: float,
     margin: float,
+    lines: NDArray[np.float64] | None = None,
 ) -> Measurement | None:
     """The shifts one piece of a fixture allows (None: it allows no measurement): P (K, 3)
-    its reference points; Pr, Q both scans' structure over it (and about it, along x)."""
+    its reference points; Pr, Q both scans' structure over it (and about it, along x);
+    ``lines``: :func:`_line_positions` of P's x, when the caller has them."""
     if len(P) < 12 or len(Pr) < 12 or len(Q) < 12:
         return None
-    lr = _line_positions(P[:, 0], s_r)
+    lr = _line_positions(P[:, 0], s_r) if lines is None else lines
     if not _resolved(P[:, 0], s_r, lr):
         return None  # the lines run into one another here (see ``tile_m``)
     lc = _run_near(_line_positions(Q[:, 0], s_c), s_c, lr[0], lr[-1])
@@ -597,7 +602,7 @@ def fit_shifts(measurements: list[Measurement], params: AlongTrackParams) -> Alo
     prior = np.array(
         [params.prior_offset_m, params.prior_scale, params.prior_shear, params.prior_shear]
     )
-    inl = _consensus(pos, measurements, centre, params)
+    inl = _consensus(pos, measurements, vote, centre, params)
     for _ in range(3):
         if float(vote[inl].sum()) < params.min_measurements - 1e-9:
             return _note(
@@ -688,15 +693,16 @@ def _note(fit: AlongTrackFit, text: str) -> AlongTrackFit:
 def _consensus(
     pos: NDArray[np.float64],
     measurements: list[Measurement],
+    vote: NDArray[np.float64],
     centre: NDArray[np.float64],
     params: AlongTrackParams,
 ) -> NDArray[np.bool_]:
     """Fixtures that agree with the model most of them agree with, on their middle shifts
     (within their half-widths plus ``inlier_m``). Every minimal subset of the resolvable terms
-    proposes a model (at most 2000, drawn with fixed seeds beyond that)."""
+    proposes a model (at most 2000, drawn with fixed seeds beyond that). ``vote`` (M,): each
+    measurement's share of its fixture's vote."""
     s = np.array([m.shift_m for m in measurements])
     tol = np.array([m.half_width_m for m in measurements]) + params.inlier_m
-    vote = 1.0 / np.array([m.tiles for m in measurements], dtype=np.float64)
     n = len(s)
     terms = [0]
     if np.ptp(pos[:, 0]) >= params.window_m:
