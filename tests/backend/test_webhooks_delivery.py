@@ -34,7 +34,11 @@ from backend.alarms.webhooks import (
     verify,
 )
 
+# The deadline that the timeout tests put to slow, trickling or hung peers.
 TIMEOUT_S = 0.3
+# The budget of attempts to a receiver that answers at once: these tests are about outcomes and
+# signatures, and the first request of a run on a busy 2-core machine once took 0.47 s.
+PROMPT_S = 2.0
 DATA = {"tube": "T1", "segment": "S04", "chainage_m": 1234.5, "level": "critical"}
 
 
@@ -212,7 +216,7 @@ def secret() -> str:
 
 
 def send(receiver: Receiver, path: str, secret: str, **kwargs):  # type: ignore[no-untyped-def]
-    options = {"timeout_s": TIMEOUT_S, "allowed_hosts": {"127.0.0.1"}, **kwargs}
+    options = {"timeout_s": PROMPT_S, "allowed_hosts": {"127.0.0.1"}, **kwargs}
     msg_id = options.pop("msg_id", new_message_id())
     return deliver(receiver.url(path), [secret], msg_id, "alarm.raised", DATA, **options)
 
@@ -251,7 +255,7 @@ def test_500_asks_for_a_retry(receiver: Receiver, secret: str) -> None:
 
 
 def test_a_receiver_slower_than_the_timeout_is_a_retry(receiver: Receiver, secret: str) -> None:
-    attempt = send(receiver, "/slow", secret)
+    attempt = send(receiver, "/slow", secret, timeout_s=TIMEOUT_S)
     assert attempt.outcome is DeliveryOutcome.RETRY
     assert attempt.status_code is None and "timed out" in (attempt.error or "")
     assert TIMEOUT_S * 0.9 <= attempt.duration_s < TIMEOUT_S + 0.5
@@ -260,13 +264,13 @@ def test_a_receiver_slower_than_the_timeout_is_a_retry(receiver: Receiver, secre
 def test_trickled_headers_are_cut_off_at_the_total_deadline(
     receiver: Receiver, secret: str
 ) -> None:
-    attempt = send(receiver, "/trickle-headers", secret)
+    attempt = send(receiver, "/trickle-headers", secret, timeout_s=TIMEOUT_S)
     assert attempt.outcome is DeliveryOutcome.RETRY and attempt.status_code is None
     assert attempt.duration_s < TIMEOUT_S + 0.5
 
 
 def test_a_2xx_with_a_trickled_body_counts_as_delivered(receiver: Receiver, secret: str) -> None:
-    attempt = send(receiver, "/trickle-body", secret)
+    attempt = send(receiver, "/trickle-body", secret, timeout_s=TIMEOUT_S)
     assert attempt.outcome is DeliveryOutcome.DELIVERED and attempt.status_code == 200
     assert 0 < len(attempt.response_excerpt) < 60
     assert attempt.duration_s < TIMEOUT_S + 0.5
@@ -335,7 +339,7 @@ def test_during_rotation_either_secret_verifies(receiver: Receiver) -> None:
         msg_id,
         "alarm.cleared",
         DATA,
-        timeout_s=TIMEOUT_S,
+        timeout_s=PROMPT_S,
         allowed_hosts={"127.0.0.1"},
     )
     (got,) = receiver.received
@@ -366,7 +370,7 @@ def test_loopback_receiver_is_reachable_only_when_allowed(receiver: Receiver, se
         new_message_id(),
         "alarm.raised",
         DATA,
-        timeout_s=TIMEOUT_S,
+        timeout_s=PROMPT_S,
         allowed_hosts={"Control-Room.test"},
         resolve=loopback_resolver,
     )
@@ -389,7 +393,7 @@ def test_the_request_goes_to_the_checked_address_with_the_urls_host(
         new_message_id(),
         "alarm.raised",
         DATA,
-        timeout_s=TIMEOUT_S,
+        timeout_s=PROMPT_S,
         allowed_hosts={"control-room.test"},
         resolve=counting,
     )
@@ -500,7 +504,7 @@ def _ipv6_loopback_available() -> bool:
 @pytest.mark.skipif(not _ipv6_loopback_available(), reason="no IPv6 loopback here")
 def test_ipv6_loopback_needs_the_allow_list_too(secret: str) -> None:
     with Receiver("::1") as r6:
-        kwargs = {"timeout_s": TIMEOUT_S}
+        kwargs = {"timeout_s": PROMPT_S}
         refused = deliver(r6.url("/ok"), [secret], "m6", "alarm.raised", DATA,
                           allowed_hosts={"127.0.0.1"}, **kwargs)  # fmt: skip
         assert refused.outcome is DeliveryOutcome.REJECTED
