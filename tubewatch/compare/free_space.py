@@ -84,7 +84,9 @@ def polar(
     """Beam angle (rad, in [-pi, pi)) and in-plane range (m) of points (N, 3) about the axis."""
     dy = points[:, 1] - axis_yz[0]
     dz = points[:, 2] - axis_yz[1]
-    return np.arctan2(dz, dy), np.hypot(dy, dz)
+    theta = np.arctan2(dz, dy)
+    # The range into dy's own array: one (N,) temporary less, the same values.
+    return theta, np.hypot(dy, dz, out=dy)
 
 
 def bin_x_for(line_spacing_m: float, params: FreeSpaceParams) -> float:
@@ -104,14 +106,27 @@ def build_range_image(
     ba = np.deg2rad(params.range_bin_angle_deg)
     n_x = int(np.ceil((x1_m - x0_m) / bin_x_m)) + 1
     n_a = int(np.ceil(2 * np.pi / ba))
+    # The per-point arrays are (N,) 8-byte arrays, 48 MB each on a 6 M-point scan: each is
+    # formed in place of one it is made from where the dtypes allow, and dropped once used
+    # (the same arithmetic element by element as the expressions written out).
     theta, rng = polar(points, axis_yz)
-    ix = np.floor((points[:, 0] - x0_m) / bin_x_m).astype(np.int64)
-    ia = np.floor((theta + np.pi) / ba).astype(np.int64) % n_a
+    theta += np.pi
+    q = theta / ba  # not in place: ba is a float64 scalar, which sets the quotient's dtype
+    del theta
+    ia = np.floor(q, out=q).astype(np.int64)
+    ia %= n_a
+    q = points[:, 0] - x0_m
+    q /= bin_x_m
+    ix = np.floor(q, out=q).astype(np.int64)
+    del q
     ok = (ix >= 0) & (ix < n_x)
     x = points[:, 0]
     if not ok.all():  # the pipeline's x range holds every point: no copies then
         ix, ia, rng, x = ix[ok], ia[ok], rng[ok], x[ok]
-    flat = ix * n_a + ia
+    flat = ix
+    flat *= n_a
+    flat += ia
+    del ix, ia
     size = n_x * n_a
     counts = np.bincount(flat, minlength=size).reshape(n_x, n_a)
     has = counts > 0
@@ -126,7 +141,9 @@ def build_range_image(
         np.copyto(sums, np.nan, where=empty)
         return sums.astype(np.float32)
 
-    mean, mean_x = mean_of(rng), mean_of(x)
+    mean = mean_of(rng)
+    del rng
+    mean_x = mean_of(x)
     rows = np.arange(n_x, dtype=np.int32)[:, None]
     # Running max / min along x, a row at a time: np.maximum.accumulate along axis 0 walks
     # the image column by column, five times slower; the values are the same.

@@ -254,6 +254,7 @@ def _compare(
             ref_model.planes if params.registration.voxel_size_m == det.plane_voxel_m else None
         ),
         reference_lines=ref_model.lines,
+        reference_points=ref_model.points,
         on_progress=lambda f, s: on_progress(0.45 * f, s),
     )
     cmp_aligned = reg.apply(cmp_cloud.points)
@@ -272,16 +273,22 @@ def _compare(
     # 5 (early). The tube itself from the reference alone, beside detection (not beside
     # registration, whose KD-tree queries take both cores): centreline, gradient, diameter,
     # ovality; the envelope's clearance joins it at the end.
-    def tube_profile() -> tuple[TubeProfile, float]:
+    # It reads the model's float64 points (what it would convert ``ref`` to: one copy less).
+    def tube_profile(points: NDArray[np.float64]) -> tuple[TubeProfile, float]:
         t_tube = time.perf_counter()
-        out = analyse_tube(ref, params.tube, chainage_origin_m=float(reference.origin[0]))
+        out = analyse_tube(points, params.tube, chainage_origin_m=float(reference.origin[0]))
         return out, time.perf_counter() - t_tube
 
-    profile_later = side.submit(tube_profile)
+    profile_later = side.submit(tube_profile, ref_model.points)
     changes = detect_changes(
         ref_model, cmp_model, det, registration_error_m=_reg_error(reg), x_bound=reg.x_bound_at
     )
     timings["detect"] = time.perf_counter() - t
+    # Beyond detection only the points and line spacings of the models are read: the rest
+    # (plane maps, fitted planes, dense indexes) goes now.
+    ref_points, ref_spacing = ref_model.points, ref_model.line_spacing_m
+    cmp_spacing = cmp_model.line_spacing_m
+    del ref_model, cmp_model
 
     # 4. Group changed points into anomaly objects; anything in the envelope is critical.
     on_progress(0.8, "objects")
@@ -291,23 +298,23 @@ def _compare(
     )
     small = params.objects.min_partner_points
     cmp_groups = group_points(
-        cmp_aligned, changes.comparison.changed, params.objects, small, cmp_model.line_spacing_m
+        cmp_aligned, changes.comparison.changed, params.objects, small, cmp_spacing
     )
     ref_groups = group_points(
-        ref_model.points, changes.reference.changed, params.objects, small, ref_model.line_spacing_m
+        ref_points, changes.reference.changed, params.objects, small, ref_spacing
     )
     objects = build_anomalies(
         cmp_aligned,
         changes.comparison.deviation_m,
         cmp_groups,
-        ref_model.points,
+        ref_points,
         changes.reference.deviation_m,
         ref_groups,
         params.objects,
         chainage_origin_m=float(reference.origin[0]),
         in_envelope=env_mask,
-        comparison_line_spacing_m=cmp_model.line_spacing_m,
-        reference_line_spacing_m=ref_model.line_spacing_m,
+        comparison_line_spacing_m=cmp_spacing,
+        reference_line_spacing_m=ref_spacing,
         comparison_min_extent_x_m=changes.comparison.min_extent_x_m,
         reference_min_extent_x_m=changes.reference.min_extent_x_m,
         comparison_line_after_m=changes.comparison.line_after_m,
@@ -327,6 +334,8 @@ def _compare(
         objects.comparison_labels,
         objects.reference_labels,
     )
+    # The groups' member lists and the reference's float64 points are not needed beyond here.
+    del cmp_groups, ref_groups, ref_points
     timings["objects"] = time.perf_counter() - t
 
     # 5. The tube itself (analysed alongside the steps above), and the envelope's clearance.
@@ -348,7 +357,8 @@ def _compare(
         tube=profile,
         timings_s=timings,
         params=params,
-        reference_points=ref_model.points.astype(np.float32),
+        # The reference's finite points as given (float32 to float64 and back is exact).
+        reference_points=ref.astype(np.float32),
         reference_origin=reference.origin.copy(),
         aligned_comparison=PointCloud(
             cmp_aligned.astype(np.float32), dict(cmp_cloud.fields), reference.origin.copy()

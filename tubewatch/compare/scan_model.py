@@ -2,12 +2,13 @@
 
 Registration needs the reference's plane map; detection needs both scans' plane maps, range
 images about their own axes, noise and line spacing; objects need the line spacing. Each is
-computed once per scan here instead of in every stage.
+computed once per scan here instead of in every stage (the range image on request: one
+detection direction reads it).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,16 +24,16 @@ class ScanModel:
     """points: (N, 3) float64, metres, in the comparison's frame (the reference's local frame);
     geometry: the scanner's axis in that frame; planes: the plane map (voxels of
     ``plane_voxel_m`` with covariances); noise_sigma_m: the sensor's noise along surface
-    normals; lines: how the scan samples x (the distance between its lines)."""
+    normals; lines: how the scan samples x (the distance between its lines).
+
+    A plane map built here keeps no ``point_voxel``: no stage reads it, and it is (N,) int64
+    (48 MB a 6 M-point scan, held from registration to the end of detection)."""
 
     points: NDArray[np.float64]
     geometry: ScannerGeometry
     planes: VoxelMap
     noise_sigma_m: float
     lines: LineStructure
-    _images: dict[tuple[float, float, FreeSpaceParams], RangeImage] = field(
-        default_factory=dict, repr=False
-    )
 
     @classmethod
     def build(
@@ -47,7 +48,10 @@ class ScanModel:
         vmap = (
             planes
             if planes is not None
-            else build_voxel_map(pts, plane_voxel_m, with_covariance=True)
+            else replace(
+                build_voxel_map(pts, plane_voxel_m, with_covariance=True),
+                point_voxel=np.zeros(0, np.intp),
+            )
         )
         lines = line_structure(pts)
         return cls(pts, geometry, vmap, noise_sigma(vmap, lines.is_line_scan), lines)
@@ -66,14 +70,11 @@ class ScanModel:
         return fit_planes(self.planes, min_points, line_scan=self.lines.is_line_scan)
 
     def range_image(self, x0_m: float, x1_m: float, params: FreeSpaceParams) -> RangeImage:
-        """The scan's range image about its axis over [x0_m, x1_m) (cached)."""
-        key = (round(x0_m, 6), round(x1_m, 6), params)
-        if key not in self._images:
-            bin_x = bin_x_for(self.line_spacing_m, params)
-            self._images[key] = build_range_image(
-                self.points, self.axis_yz_m, params, x0_m, x1_m, bin_x
-            )
-        return self._images[key]
+        """The scan's range image about its axis over [x0_m, x1_m), built on each call: the
+        one detection direction that reads it needs it once, and kept, the two scans' images
+        of a 6 M-point pair held 0.23 GB to the end of the comparison."""
+        bin_x = bin_x_for(self.line_spacing_m, params)
+        return build_range_image(self.points, self.axis_yz_m, params, x0_m, x1_m, bin_x)
 
 
 def noise_sigma(vmap: VoxelMap, line_scan: bool = False) -> float:

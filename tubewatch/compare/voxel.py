@@ -49,7 +49,8 @@ class VoxelMap:
 
     keys: (V,) sorted int64 voxel keys.  coords: (V, 3) int64 voxel indices.
     counts: (V,) points per voxel.  means: (V, 3) float64 centroids, metres.
-    covariances: (V, 3, 3) float64 or None.  point_voxel: (N,) voxel index of every input point.
+    covariances: (V, 3, 3) float64 or None.  point_voxel: (N,) voxel index of every input point
+    (empty in a scan model's plane map, which does not keep it).
     size_m: (3,) voxel edges.
     """
 
@@ -144,7 +145,8 @@ _DENSE_CELLS_MAX = 48_000_000
 
 def _group(coords: list[NDArray[np.int64]]) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
     """Occupied voxels (V, 3), sorted lexicographically, and each point's voxel index (N,),
-    from the points' voxel indices as three columns (N,) each.
+    from the points' voxel indices as three columns (N,) each. The columns are used up (the
+    list is emptied): the cells are formed in the first one's array.
 
     Where the occupied box is small enough (a tube segment at centimetre voxels is), a dense
     lookup table replaces sorting: two passes over the points and no O(N log N) step.
@@ -155,12 +157,13 @@ def _group(coords: list[NDArray[np.int64]]) -> tuple[NDArray[np.int64], NDArray[
     if n_cells <= _DENSE_CELLS_MAX:
         # lin = ((c0 - lo0) * d1 + (c1 - lo1)) * d2 + (c2 - lo2), in place in one array
         # (integers: the same values in any order of operations).
-        lin = coords[0] - lo[0]
+        lin = coords.pop(0)
+        lin -= lo[0]
         lin *= dims[1]
-        lin += coords[1]
+        lin += coords.pop(0)
         lin -= lo[1]
         lin *= dims[2]
-        lin += coords[2]
+        lin += coords.pop(0)
         lin -= lo[2]
         # Marks, not counts: a bool per cell instead of an int64 (the box has millions).
         seen = np.zeros(n_cells, dtype=bool)
@@ -172,6 +175,7 @@ def _group(coords: list[NDArray[np.int64]]) -> tuple[NDArray[np.int64], NDArray[
         vox = np.stack(np.unravel_index(occupied, tuple(int(d) for d in dims)), axis=1) + lo
         return vox.astype(np.int64), np.take(lut, lin)
     keys = pack_keys(np.stack(coords, axis=1))
+    coords.clear()
     ukeys, inverse = np.unique(keys, return_inverse=True)
     return unpack_keys(ukeys), inverse.astype(np.intp)
 
@@ -200,13 +204,21 @@ def build_voxel_map(
     # same arithmetic element by element.
     inv = (1.0 / size).astype(pts.dtype)
     coords = [np.floor(pts[:, k] * inv[k]).astype(np.int64) for k in range(3)]
-    vox, point_voxel = _group(coords)
+    vox, point_voxel = _group(coords)  # uses the columns up: (N,) int64 each, 48 MB at 6 M
     n_vox = len(vox)
     counts = np.bincount(point_voxel, minlength=n_vox).astype(np.int64)
     # Statistics relative to each voxel's corner keep float64 sums exact enough far from 0.
     # (A float32 column is promoted exactly: the same differences as of its float64 copy.)
-    q = [pts[:, k] - coords[k] * size[k] for k in range(3)]
-    sums = np.stack([np.bincount(point_voxel, weights=q[k], minlength=n_vox) for k in range(3)], 1)
+    # Each point's corner is its voxel's, gathered (the same product of the same integer);
+    # the difference is formed in the corners' array, and kept only for the second moments.
+    q: list[NDArray[np.float64]] = []
+    sums = np.empty((n_vox, 3))
+    for k in range(3):
+        corner = np.take(vox[:, k] * size[k], point_voxel)
+        qk = np.subtract(pts[:, k], corner, out=corner)
+        sums[:, k] = np.bincount(point_voxel, weights=qk, minlength=n_vox)
+        if with_covariance:
+            q.append(qk)
     n = counts[:, None].astype(np.float64)
     local_mean = sums / n
     means = local_mean + vox * size
@@ -217,6 +229,7 @@ def build_voxel_map(
             for j in range(i, 3):
                 m = np.bincount(point_voxel, weights=q[i] * q[j], minlength=n_vox) / n[:, 0]
                 covs[:, i, j] = covs[:, j, i] = m - local_mean[:, i] * local_mean[:, j]
+        del q
     return VoxelMap(pack_keys(vox), vox, counts, means, covs, point_voxel, size)
 
 

@@ -220,6 +220,7 @@ def register(
     global_init: bool = False,
     reference_map: VoxelMap | None = None,
     reference_lines: LineStructure | None = None,
+    reference_points: NDArray[np.float64] | None = None,
     on_progress: ProgressFn = no_progress,
 ) -> RegistrationResult:
     """Align ``comparison`` to ``reference``.
@@ -230,8 +231,14 @@ def register(
     reference_map: the reference's voxel map at ``voxel_size_m`` with covariances, when the
         caller has it already (the pipeline shares it with detection).
     reference_lines: the reference's line structure, when the caller has it already.
+    reference_points: the reference's finite points as float64, when the caller has them
+        already (the pipeline's scan model: a second copy of a 6 M-point scan is 144 MB).
     """
-    ref = reference.finite().points.astype(np.float64)
+    ref = (
+        reference.finite().points.astype(np.float64)
+        if reference_points is None
+        else reference_points
+    )
     cmp = comparison.finite().points.astype(np.float64)
     if len(ref) < 100 or len(cmp) < 100:
         raise ValueError(f"too few finite points to register ({len(ref)} and {len(cmp)})")
