@@ -159,13 +159,16 @@ def detect_direction(
         ahead = centroids.copy()
         ahead[:, 0] += bound
         after_v = next_line_x(ahead, image, test) + bound
-        line_after = after_v[vox_a.point_voxel].astype(np.float32)
+        # Per voxel to float32, then to the points: the same values as gathering first, and
+        # no (N,) float64 temporary (48 MB a 6 M-point scan).
+        line_after = after_v.astype(np.float32)[vox_a.point_voxel]
+    del image  # B's range image (0.1 GB on a 6 M-point scan) is not read beyond here
     deviation = _deviation_to_planes(a.points, vox_a, b, params)
     return DirectionResult(
         deviation_m=deviation,
         changed=changed_v[vox_a.point_voxel],
         visible_in_other=visible_v[vox_a.point_voxel],
-        lod_m=tol[vox_a.point_voxel].astype(np.float32),
+        lod_m=tol.astype(np.float32)[vox_a.point_voxel],
         min_extent_x_m=min_extent,
         line_after_m=line_after,
     )

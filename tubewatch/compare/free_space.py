@@ -302,12 +302,23 @@ def free_space_test(
         return np.zeros(0, bool), np.zeros(0, bool)
     wa = _window_bins(queries, image, params, extra_window_rad)
     # Fast first: the bracketing lines alone; what passes is tested over its whole bound.
-    changed, visible = _bracket_test(queries, tol_m, image, params, wa)
+    # In blocks of queries: each query's test is its own, and the dozen (Q,) temporaries of
+    # a whole 6 M-point scan's patches held 0.2-0.3 GB at once.
+    changed = np.empty(q, dtype=bool)
+    visible = np.empty(q, dtype=bool)
+    for start in range(0, q, _QUERY_BLOCK):
+        block = slice(start, start + _QUERY_BLOCK)
+        changed[block], visible[block] = _bracket_test(
+            queries[block], tol_m[block], image, params, wa[block]
+        )
     cand = np.flatnonzero(changed)
     if len(cand):
         sub = None if extra_window_rad is None else np.broadcast_to(extra_window_rad, (q,))[cand]
         changed[cand] = _spanning_test(queries[cand], tol_m[cand], bound[cand], image, params, sub)
     return changed, visible
+
+
+_QUERY_BLOCK = 1 << 18
 
 
 def next_line_x(
