@@ -3,9 +3,16 @@ does not bend it, and the bound it reports covers the truth."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
-from tubewatch.compare.register.along_track import AlongTrackParams, Measurement, fit_shifts
+from tubewatch.compare.register.along_track import (
+    AlongTrackParams,
+    Measurement,
+    _cross_sections,
+    fit_shifts,
+)
 
 PARAMS = AlongTrackParams()
 TRUE = np.array([0.031, 0.0015, -0.004, 0.003])  # offset, scale, shear y, shear z
@@ -166,3 +173,48 @@ def test_a_few_tight_wrong_fixtures_widen_the_bound_where_they_carry_the_fit() -
     probe = np.array([[x, 0.99, 2.9] for x in (3.2, 5.5, 12.4)])
     est = np.column_stack([np.ones(len(probe)), probe - fit.centre]) @ fit.coefficients
     assert np.all(np.abs(est - shift(2.9)) <= fit.x_bound_at(probe))
+
+
+def test_fixtures_as_good_as_their_intervals_get_a_bound_that_holds_and_is_not_absurd() -> None:
+    """Where every fixture's interval is honest (the truth anywhere inside it), the error in
+    units of the reported sigma has an RMS below 1 (the bound is on the safe side: the fit's
+    covariance and the jackknife both estimate the spread and are added) and above 0.5 (it
+    is not more than twice as wide as it need be), and the 3-sigma bound holds every draw."""
+    probe = np.array([[7.5, 1.1, 1.2], [1.0, -1.1, 0.4], [14.0, 1.1, 2.4]])
+    z = []
+    for seed in range(100):
+        ms, _ = fixtures(20, 0.01, seed=100 + seed)
+        fit = fit_shifts(ms, PARAMS)
+        est = np.column_stack([np.ones(len(probe)), probe - fit.centre]) @ fit.coefficients
+        z.append((est - truth(probe)) / fit.sigma_x_at(probe))
+    rms = np.sqrt(np.mean(np.square(z), axis=0))
+    assert np.all((rms > 0.5) & (rms < 1.0)), rms
+    assert np.all(np.abs(z) <= PARAMS.bound_sigmas)
+
+
+def test_pieces_at_one_place_along_x_weigh_as_one_fixture() -> None:
+    """A frame round a corridor, cut into a dozen fixtures (one per face and height), is
+    bracketed by the same lines of both scans: where those lines fell is one draw, and all
+    its intervals miss the truth together. Joined, they weigh and vote as one fixture, and
+    the bound holds the truth; counted as twelve, they pulled x beyond it."""
+    ms, _ = fixtures(20, 0.01, seed=7)
+    frame_yz = [(y, z) for y in (-1.5, 1.5) for z in (0.5, 1.3, 2.1, 2.9)] + [
+        (y, 3.7) for y in (-1.0, -0.3, 0.4, 1.1)
+    ]
+    frame = []
+    for i, (y, z) in enumerate(frame_yz):
+        p = np.array([[5.93 + 0.001 * (i % 3), y, z]])
+        s = float(truth(p)[0])
+        # Every piece's interval lies 5 mm beyond the truth, on the same side.
+        frame.append(Measurement(*p[0], s + 0.005, s + 0.025, fixture=100 + i))
+    joined = _cross_sections([replace(m, fixture=i) for i, m in enumerate(ms)] + frame, 0.005)
+    assert {m.fixture for m in joined[20:]} == {joined[20].fixture}
+    assert all(m.tiles == len(frame) for m in joined[20:])
+    assert all(m.tiles == 1 for m in joined[:20])
+    fit = fit_shifts(joined, PARAMS)
+    assert fit.n_measurements == 21
+    probe = np.column_stack(
+        [np.linspace(0, 15, 40), np.linspace(-1.5, 1.5, 40), np.linspace(0.3, 3.6, 40)]
+    )
+    est = np.column_stack([np.ones(len(probe)), probe - fit.centre]) @ fit.coefficients
+    assert np.all(np.abs(est - truth(probe)) <= fit.x_bound_at(probe))

@@ -12,11 +12,12 @@ is fitted to the fixtures that agree (a moved fixture does not), each weighed by
 (none much tighter than the typical one), with the mover's tolerances as priors
 (:func:`fit_shifts`). A fixture across which the reference's lines cannot be told apart (a
 rib round a tube on helical lines) is measured in tiles of its cross-section, which together
-weigh as one fixture. Its covariance, plus a delete-one-fixture jackknife of the fit (how
-much it rests on single fixtures), gives x's uncertainty at every point: small at the
-fixtures, large where the fixtures leave a term open (all of them at one height: no pitch).
-Detection takes ``bound_sigmas`` of it as its along-track
-tolerance. Without enough fixtures x keeps the encoder's value, and the tolerance says so.
+weigh as one fixture; so do pieces at one place along x (:func:`_cross_sections`). Its
+covariance, plus a delete-one-fixture jackknife of the fit (how much it rests on single
+fixtures), gives x's uncertainty at every point: small at the fixtures, large where the
+fixtures leave a term open (all of them at one height: no pitch). Detection takes
+``bound_sigmas`` of it as its along-track tolerance. Without enough fixtures x keeps the
+encoder's value, and the tolerance says so.
 """
 
 from __future__ import annotations
@@ -509,7 +510,50 @@ def shifts_of_structure(
             if m is not None:
                 found.append(m)
         out.extend(replace(m, tiles=len(found), fixture=k) for m in found)
-    return out
+    return _cross_sections(out, CROSS_SECTION_SPACINGS * max(s_r, s_c))
+
+
+CROSS_SECTION_SPACINGS = 0.25
+"""Pieces whose places along x lie within this share of the coarser line spacing of each
+other are one cross-section's evidence (:func:`_cross_sections`)."""
+
+
+def _cross_sections(measurements: list[Measurement], tol_m: float) -> list[Measurement]:
+    """The measurements with the pieces of one cross-section joined into one fixture: those
+    of one fixture, and those whose places along x lie within ``tol_m`` of one another
+    (linked in a chain). Pieces at one place along x are bracketed by the same lines of both
+    scans: where those lines fell is one draw for all of them, so their intervals err
+    together (a frame round a corridor, cut into a fixture per face, gave a dozen intervals
+    that all missed the truth by the same half line). Together they weigh, and vote, as one."""
+    m = len(measurements)
+    if m < 2:
+        return measurements
+    parent = list(range(m))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    def join(i: int, j: int) -> None:
+        parent[root(i)] = root(j)
+
+    first_of: dict[int, int] = {}
+    for i, piece in enumerate(measurements):
+        if piece.fixture >= 0:
+            join(i, first_of.setdefault(piece.fixture, i))
+    order = np.argsort([piece.x_m for piece in measurements], kind="stable")
+    xs = np.array([measurements[i].x_m for i in order])
+    for a, b, gap in zip(order[:-1], order[1:], np.diff(xs), strict=True):
+        if gap <= tol_m:
+            join(int(a), int(b))
+    roots = [root(i) for i in range(m)]
+    size = {r: roots.count(r) for r in set(roots)}
+    return [
+        replace(piece, tiles=size[r], fixture=r)
+        for piece, r in zip(measurements, roots, strict=True)
+    ]
 
 
 def _in_box(
@@ -623,7 +667,9 @@ def fit_shifts(measurements: list[Measurement], params: AlongTrackParams) -> Alo
     # Fixtures that scatter more than their intervals say widen the uncertainty; none earns a
     # smaller one by agreeing better: the pieces of one fixture share its lines, and agree for
     # that reason alone.
-    # How much the estimate rests on single fixtures adds to it (:func:`_jackknife`).
+    # How much the estimate rests on single fixtures adds to it (:func:`_jackknife`). (Taking
+    # the wider of the two instead of their sum, the bound matched the error where intervals
+    # are honest, but on the simulator's tuning runs it let more points lie beyond it.)
     cov = max(chi2, 1.0) * np.linalg.inv(H) + _jackknife(
         X, s, 1.0 / err**2, inl, np.diag(1.0 / prior**2), _groups(measurements)
     )
