@@ -97,7 +97,8 @@ def _listed(a: np.ndarray) -> list[float | None]:
 
 
 def _bin_index(x: np.ndarray, lo: float, bin_m: float, n_bins: int) -> np.ndarray:
-    return np.clip(((x - lo) / bin_m).astype(np.int64), 0, n_bins - 1)
+    index: np.ndarray = np.clip(((x - lo) / bin_m).astype(np.int64), 0, n_bins - 1)
+    return index
 
 
 def _masked_max(x: np.ndarray, values: np.ndarray, keep: np.ndarray, lo: float, bin_m: float,
