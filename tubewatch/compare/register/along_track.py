@@ -29,6 +29,8 @@ from math import comb
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from tubewatch.compare.register.icp import _CHUNK, apply_transform
 
@@ -528,31 +530,25 @@ def _cross_sections(measurements: list[Measurement], tol_m: float) -> list[Measu
     m = len(measurements)
     if m < 2:
         return measurements
-    parent = list(range(m))
-
-    def root(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    def join(i: int, j: int) -> None:
-        parent[root(i)] = root(j)
-
+    # Edges: each piece to the first piece of its fixture, and to its neighbour along x
+    # where they lie within tol_m.
     first_of: dict[int, int] = {}
-    for i, piece in enumerate(measurements):
-        if piece.fixture >= 0:
-            join(i, first_of.setdefault(piece.fixture, i))
+    same = [
+        (i, first_of.setdefault(piece.fixture, i))
+        for i, piece in enumerate(measurements)
+        if piece.fixture >= 0
+    ]
     order = np.argsort([piece.x_m for piece in measurements], kind="stable")
-    xs = np.array([measurements[i].x_m for i in order])
-    for a, b, gap in zip(order[:-1], order[1:], np.diff(xs), strict=True):
-        if gap <= tol_m:
-            join(int(a), int(b))
-    roots = [root(i) for i in range(m)]
-    size = {r: roots.count(r) for r in set(roots)}
+    gaps = np.diff(np.array([measurements[i].x_m for i in order]))
+    near = np.flatnonzero(gaps <= tol_m)
+    rows = np.r_[[a for a, _ in same], order[near]].astype(np.intp)
+    cols = np.r_[[b for _, b in same], order[near + 1]].astype(np.intp)
+    edges = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(m, m))
+    _, label = connected_components(edges, directed=False)
+    size = np.bincount(label)
     return [
-        replace(piece, tiles=size[r], fixture=r)
-        for piece, r in zip(measurements, roots, strict=True)
+        replace(piece, tiles=int(size[g]), fixture=int(g))
+        for piece, g in zip(measurements, label, strict=True)
     ]
 
 
