@@ -59,6 +59,37 @@ def test_an_object_on_two_sparse_lines_is_one_group_whatever_the_lines_phase() -
     assert group_points(gap, np.ones(len(gap), bool), PARAMS, 4, line_spacing_m=0.09).n_groups == 2
 
 
+def _sliver(x: float, y0: float, z0: float, width_m: float, height_m: float) -> np.ndarray:
+    """One scan line's piece across a sliver at (x, y0..y0+width, z0..z0+height): a point per
+    1 cm square."""
+    y, z = np.meshgrid(np.arange(y0, y0 + width_m, 0.01), np.arange(z0, z0 + height_m, 0.01))
+    return np.column_stack([np.full(y.size, x), y.ravel(), z.ravel()])
+
+
+def test_full_pieces_on_sparse_lines_join_and_few_point_slivers_do_not() -> None:
+    # A tray moved 5 cm across the tube leaves on each line 11 cm apart the strip it left:
+    # 6 x 4 cm, 24 points a line. One group over the nine lines (narrower than 8 cm across,
+    # they stayed nine one-line pieces under the rule this replaced).
+    xs = 5.0 + 0.11 * np.arange(9)
+    strip = np.vstack([_sliver(x, -1.40, 1.00, 0.06, 0.04) for x in xs])
+    g = group_points(strip, np.ones(len(strip), bool), PARAMS, 4, line_spacing_m=0.11)
+    assert g.n_groups == 1 and (g.labels == 0).all()
+    # Mixed pixels along a cable's edge: a 2 x 2 cm sliver of 4 points on each line. The
+    # slivers stay apart (each is too few points to be an object by itself)...
+    edge = np.vstack([_sliver(x, -1.40, 1.20, 0.02, 0.02) for x in xs])
+    g = group_points(edge, np.ones(len(edge), bool), PARAMS, 4, line_spacing_m=0.11)
+    assert g.n_groups == 9
+    # ... nor does such a sliver on the next line make a bracket seen on one line a two-line
+    # object: the bracket's piece stays one line wide (unconfirmed where lines are sparse).
+    one_line = np.vstack(
+        [_sliver(5.0, -1.41, 1.00, 0.08, 0.20), _sliver(5.11, -1.40, 1.10, 0.02, 0.02)]
+    )
+    g = group_points(one_line, np.ones(len(one_line), bool), PARAMS, 4, line_spacing_m=0.11)
+    assert g.n_groups == 2
+    bracket = one_line[g.labels == g.labels[0]]
+    assert np.ptp(bracket[:, 0]) == 0.0
+
+
 def test_more_faces_of_a_displaced_object_join_it_rather_than_a_second_mark() -> None:
     # A pillar moved across the tube: its old face missing, its new face appeared, and a side
     # face newly seen a few cm off, not touching the new face's cells.

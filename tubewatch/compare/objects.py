@@ -40,9 +40,8 @@ class ObjectParams(BaseModel):
     groups join across lines only where their cross-sections overlap (``join_overlap``)."""
     join_overlap: float = 0.5
     """Where lines are sparser than ``bridge_lines_up_to_m``, groups on neighbouring lines are
-    one object when their cross-sections overlap by this share of the smaller one..."""
-    join_min_span_m: float = 0.08
-    """... and each spans at least this across the tube (in y or z)."""
+    one object when their cross-sections overlap by this share of the smaller one, and each
+    holds ``min_points`` (each line's piece is evidence enough to be an object by itself)."""
     min_points: int = 15
     min_partner_points: int = 4
     """A smaller group still counts as the other half of a displacement (a move along x often
@@ -178,10 +177,15 @@ def _join_across_lines(
     """Where lines lie farther apart than ``bridge_lines_up_to_m``, one object seen on several
     lines is one group per line. Groups on neighbouring lines (within 1.25 spacings along x)
     join when their cross-sections overlap: each covers at least ``join_overlap`` of the
-    smaller one's box in y and z (grown by a cluster voxel), and each spans at least
-    ``join_min_span_m`` across the tube. Stray groups on two lines rarely share a footprint;
-    an object's slices do. (Slivers a few centimetres across do too, on anything that runs
-    along the tube, as a pipe's edge: they stay apart.)"""
+    smaller one's box in y and z (grown by a cluster voxel), and each holds ``min_points``.
+    Stray groups on two lines rarely share a footprint; an object's slices do. So do the
+    few-point slivers that mixed pixels leave along anything that runs along the tube (a
+    pipe's or a cable's edge), line after line: they stay apart, as does such a sliver beside
+    a one-line piece it would otherwise turn into a two-line object. A tray moved across the
+    tube leaves a full sliver of its edge on every line: those join. (Tuning seeds 0-119: with
+    no condition on the pieces 44 false anomalies, on pipes and cables; with each piece
+    spanning 8 cm across, the rule this replaces, a tray moved 52 mm on lines 136 mm apart
+    stayed nine unconfirmed pieces of 57-63 points.)"""
     lo = np.full((n, 3), np.inf)
     hi = np.full((n, 3), -np.inf)
     np.minimum.at(lo, lab, p)
@@ -189,7 +193,7 @@ def _join_across_lines(
     grow = params.cluster_voxel_m / 2
     lo_yz, hi_yz = lo[:, 1:] - grow, hi[:, 1:] + grow
     area = np.prod(hi_yz - lo_yz, axis=1)
-    wide = (hi[:, 1:] - lo[:, 1:]).max(axis=1) >= params.join_min_span_m
+    solid = np.bincount(lab, minlength=n) >= params.min_points
     parent = np.arange(n)
 
     def root(i: int) -> int:
@@ -201,7 +205,7 @@ def _join_across_lines(
     order = np.argsort(lo[:, 0])
     reach = 1.25 * spacing_m
     for k, i in enumerate(order):
-        if not wide[i]:
+        if not solid[i]:
             continue
         for j in order[k + 1 :]:
             if lo[j, 0] - hi[i, 0] > reach:
@@ -209,7 +213,7 @@ def _join_across_lines(
             inter = np.clip(
                 np.minimum(hi_yz[i], hi_yz[j]) - np.maximum(lo_yz[i], lo_yz[j]), 0, None
             )
-            if wide[j] and np.prod(inter) >= params.join_overlap * min(area[i], area[j]):
+            if solid[j] and np.prod(inter) >= params.join_overlap * min(area[i], area[j]):
                 parent[root(int(j))] = root(int(i))
     roots = np.array([root(i) for i in range(n)])
     _, joined = np.unique(roots, return_inverse=True)
