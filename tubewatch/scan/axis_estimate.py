@@ -50,7 +50,16 @@ class AxisEstimate:
 
 
 def _wrap(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    return (a + np.pi) % (2 * np.pi) - np.pi
+    """``(a + pi) % (2 pi) - pi`` for differences of two angles in [-pi, pi] (so a + pi lies in
+    [-pi, 3 pi]): there the remainder is a + pi, less 2 pi (exact) or plus 2 pi (rounded as %
+    rounds it), and -0.0 becomes -pi either way. The same values, bit for bit, three times
+    faster than the float remainder."""
+    two_pi = 2 * np.pi
+    v = a + np.pi
+    np.subtract(v, two_pi, out=v, where=v >= two_pi)
+    np.add(v, two_pi, out=v, where=v < 0)
+    v -= np.pi
+    return v
 
 
 def _spread(
@@ -68,14 +77,22 @@ def _spread(
     return mad / np.maximum(m, 1e-12), m
 
 
+def _blocks_in_order(yz: NDArray[np.float64], n: int, seed: int) -> NDArray[np.float64]:
+    """(B, L, 2): blocks of consecutive points spread over the scan (file order), about n
+    steps in all."""
+    length = 40
+    starts = np.random.default_rng(seed).integers(0, max(len(yz) - length, 1), n // length + 1)
+    idx = starts[:, None] + np.arange(min(length, len(yz)))[None, :]
+    blocks: NDArray[np.float64] = yz[idx]
+    return blocks
+
+
 def _pairs_in_order(
     yz: NDArray[np.float64], n: int, seed: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(a, b), each (M, 2): consecutive points of blocks spread over the scan (file order)."""
-    length = 40
-    starts = np.random.default_rng(seed).integers(0, max(len(yz) - length, 1), n // length + 1)
-    idx = starts[:, None] + np.arange(min(length, len(yz)))[None, :]
-    return yz[idx[:, :-1]].reshape(-1, 2), yz[idx[:, 1:]].reshape(-1, 2)
+    blocks = _blocks_in_order(yz, n, seed)
+    return blocks[:, :-1].reshape(-1, 2), blocks[:, 1:].reshape(-1, 2)
 
 
 def _slices(
@@ -123,6 +140,21 @@ def _grid_costs(
             np.arctan2(b[None, :, 1] - c[..., 1], b[None, :, 0] - c[..., 0])
             - np.arctan2(a[None, :, 1] - c[..., 1], a[None, :, 0] - c[..., 0])
         )
+        out[start : start + 64] = _spread(step, axis=1)[0]
+    return out
+
+
+def _grid_costs_in_order(
+    blocks: NDArray[np.float64], cands: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """:func:`_grid_costs` of the pairs of :func:`_pairs_in_order` (its ``blocks`` (B, L, 2)):
+    each point's angle is found once, not once as a step's start and again as the previous
+    step's end (the same angles, the same steps in the same order)."""
+    out = np.empty(len(cands))
+    for start in range(0, len(cands), 64):
+        c = cands[start : start + 64, None, None, :]
+        ang = np.arctan2(blocks[None, :, :, 1] - c[..., 1], blocks[None, :, :, 0] - c[..., 0])
+        step = _wrap(ang[:, :, 1:] - ang[:, :, :-1]).reshape(len(c), -1)
         out[start : start + 64] = _spread(step, axis=1)[0]
     return out
 
@@ -189,8 +221,8 @@ def estimate_axis(points: NDArray[np.floating], *, seed: int = 0) -> AxisEstimat
     # Column by column: a reduction over axis 0 of the strided (N, 2) view is ten times slower.
     lo = np.array([yz[:, 0].min(), yz[:, 1].min()])
     hi = np.array([yz[:, 0].max(), yz[:, 1].max()])
-    a, b = _pairs_in_order(yz, 3000, seed)
-    c = _grid(lambda k: _grid_costs(a, b, k), lo, hi, 17, 3)
+    blocks = _blocks_in_order(yz, 3000, seed)
+    c = _grid(lambda k: _grid_costs_in_order(blocks, k), lo, hi, 17, 3)
     a, b = _pairs_in_order(yz, 20000, seed + 1)
     c, uniformity, step = _refine(a, b, c)
     method = "firing-order"
