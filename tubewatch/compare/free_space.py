@@ -133,13 +133,16 @@ def build_range_image(
     empty = ~has
 
     def mean_of(weights: NDArray[np.floating]) -> NDArray[np.float32]:
-        """Per cell mean of ``weights``, NaN where empty: the sums divided in place (the image
-        is millions of cells: every full-size temporary costs as much as the arithmetic)."""
+        """Per cell mean of ``weights``, NaN where empty: the float64 quotient rounded to
+        float32 as it is stored (what ``astype`` rounds it to), with no float64 quotient
+        image (the image is millions of cells: every full-size pass costs as much as the
+        arithmetic)."""
         sums = np.bincount(flat, weights=weights, minlength=size).reshape(n_x, n_a)
+        mean = np.empty((n_x, n_a), dtype=np.float32)
         with np.errstate(invalid="ignore", divide="ignore"):
-            np.divide(sums, counts, out=sums)
-        np.copyto(sums, np.nan, where=empty)
-        return sums.astype(np.float32)
+            np.divide(sums, counts, out=mean)
+        np.copyto(mean, np.nan, where=empty)
+        return mean
 
     mean = mean_of(rng)
     del rng
