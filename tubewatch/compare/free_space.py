@@ -191,8 +191,10 @@ def _bracket_test(
     mean_range = image.mean_range_m.ravel()
     prev_x, next_x = image.prev_x.ravel(), image.next_x.ravel()
     row = ix * n_a
+    # (Where c is 0 a line's returns add +0.0 whatever its range says: c where the range
+    # passes, else 0.0, is c's share without testing c > 0 first.)
     for da in range(-int(wa.max()), int(wa.max()) + 1):
-        use = np.abs(da) <= wa
+        use = (np.abs(da) <= wa) & inside
         core = abs(da) <= base
         ja = (ia + da) % n_a
         here = row + ja
@@ -202,18 +204,18 @@ def _bracket_test(
         left = np.where(own & (own_x <= qx), ix, np.take(prev_x, here - n_a))
         right = np.where(own & (own_x > qx), ix, np.take(next_x, here + n_a))
         for side, jx in enumerate((left, right)):
-            valid = use & inside & (jx >= 0) & (jx < n_x) & (np.abs(jx - ix) <= gap)
+            valid = use & (jx >= 0) & (jx < n_x) & (np.abs(jx - ix) <= gap)
             cell = np.clip(jx, 0, n_x - 1) * n_a + ja
             c = np.where(valid, np.take(counts, cell), 0).astype(np.float64)
             m = np.take(mean_range, cell).astype(np.float64)
             if not core:
                 # Beyond the base window, where only the axis's uncertainty reaches: any
                 # surface there may be the one this ray would have met.
-                short += np.where(c > 0, np.where(m <= beyond, c, 0.0), 0.0)
+                short += np.where(m <= beyond, c, 0.0)
                 continue
             side_total[side] += c
-            side_through[side] += np.where(c > 0, np.where(m > beyond, c, 0.0), 0.0)
-            reach += np.where(c > 0, np.where(m > short_of, c, 0.0), 0.0)
+            side_through[side] += np.where(m > beyond, c, 0.0)
+            reach += np.where(m > short_of, c, 0.0)
             total_all += c
     enough = (side_total >= params.min_ray_returns).all(axis=0)
     frac = (side_through >= params.min_free_fraction * np.maximum(side_total, 1)).all(axis=0)
@@ -258,6 +260,11 @@ def _rows(
     xsum = np.zeros((q, 2 * J + 1))
     short = np.zeros((q, 2 * J + 1))
     base = _base_bins(image, params)
+    beyond, short_of = rng + tol_m, rng - tol_m  # the same sums in every pass, formed once
+    # Cells by flat index and np.take, as in _bracket_test; a line's returns add +0.0 where
+    # c is 0 whatever its range says (no c > 0 test needed).
+    counts, mean_x = image.counts.ravel(), image.mean_x_m.ravel()
+    mean_range = image.mean_range_m.ravel()
     for da in range(-w_max, w_max + 1):
         use = np.abs(da) <= wa
         core = abs(da) <= base
@@ -265,18 +272,18 @@ def _rows(
         for k, dj in enumerate(range(-J, J + 1)):
             jx = ix + dj
             ok = use & (jx >= 0) & (jx < n_x)
-            jxc = np.clip(jx, 0, n_x - 1)
-            c = np.where(ok, image.counts[jxc, ja], 0).astype(np.float64)
+            cell = np.clip(jx, 0, n_x - 1) * n_a + ja
+            c = np.where(ok, np.take(counts, cell), 0).astype(np.float64)
             if not c.any():
                 continue
-            m = image.mean_range_m[jxc, ja].astype(np.float64)
+            m = np.take(mean_range, cell).astype(np.float64)
             if not core:
-                short[:, k] += np.where(c > 0, np.where(m <= rng + tol_m, c, 0.0), 0.0)
+                short[:, k] += np.where(m <= beyond, c, 0.0)
                 continue
-            mx = np.nan_to_num(image.mean_x_m[jxc, ja].astype(np.float64))
+            mx = np.nan_to_num(np.take(mean_x, cell).astype(np.float64))
             total[:, k] += c
-            through[:, k] += np.where(c > 0, np.where(m > rng + tol_m, c, 0.0), 0.0)
-            reach[:, k] += np.where(c > 0, np.where(m > rng - tol_m, c, 0.0), 0.0)
+            through[:, k] += np.where(m > beyond, c, 0.0)
+            reach[:, k] += np.where(m > short_of, c, 0.0)
             xsum[:, k] += c * mx
     line = total >= 1
     with np.errstate(invalid="ignore", divide="ignore"):
