@@ -106,29 +106,16 @@ def build_range_image(
     ba = np.deg2rad(params.range_bin_angle_deg)
     n_x = int(np.ceil((x1_m - x0_m) / bin_x_m)) + 1
     n_a = int(np.ceil(2 * np.pi / ba))
-    # The per-point arrays are (N,) 8-byte arrays, 48 MB each on a 6 M-point scan: each is
-    # formed in place of one it is made from where the dtypes allow, and dropped once used
-    # (the same arithmetic element by element as the expressions written out).
-    theta, rng = polar(points, axis_yz)
-    theta += np.pi
-    q = theta / ba  # not in place: ba is a float64 scalar, which sets the quotient's dtype
-    del theta
-    ia = np.floor(q, out=q).astype(np.int64)
-    ia %= n_a
-    q = points[:, 0] - x0_m
-    q /= bin_x_m
-    ix = np.floor(q, out=q).astype(np.int64)
-    del q
-    ok = (ix >= 0) & (ix < n_x)
+    flat, rng, ok = _cells(points, axis_yz, x0_m, bin_x_m, ba, n_x, n_a)
     x = points[:, 0]
     if not ok.all():  # the pipeline's x range holds every point: no copies then
-        ix, ia, rng, x = ix[ok], ia[ok], rng[ok], x[ok]
-    flat = ix
-    flat *= n_a
-    flat += ia
-    del ix, ia
+        flat, rng, x = flat[ok], rng[ok], x[ok]
+    del ok
     size = n_x * n_a
-    counts = np.bincount(flat, minlength=size).reshape(n_x, n_a)
+    # Counts as int32 from the start (they are stored so): the quotients below are the same
+    # (an int32 count converts to float64 exactly, as an int64 one does), one (X, A) int64
+    # image less.
+    counts = np.bincount(flat, minlength=size).astype(np.int32).reshape(n_x, n_a)
     has = counts > 0
     empty = ~has
 
@@ -156,9 +143,47 @@ def build_range_image(
     next_x = np.where(has, rows, np.int32(n_x))
     for i in range(n_x - 2, -1, -1):
         np.minimum(next_x[i + 1], next_x[i], out=next_x[i])
-    return RangeImage(
-        counts.astype(np.int32), mean, mean_x, prev_x, next_x, x0_m, bin_x_m, ba, axis_yz
-    )
+    return RangeImage(counts, mean, mean_x, prev_x, next_x, x0_m, bin_x_m, ba, axis_yz)
+
+
+_CELL_BLOCK = 1 << 16
+
+
+def _cells(
+    points: NDArray[np.floating],
+    axis_yz: tuple[float, float],
+    x0_m: float,
+    bin_x_m: float,
+    ba: np.float64,
+    n_x: int,
+    n_a: int,
+) -> tuple[NDArray[np.int64], NDArray[np.floating], NDArray[np.bool_]]:
+    """Per point (N,): its cell ``row * n_a + angle`` of the range image, its range about the
+    axis and whether its row lies in the image. A block of rows at a time: the angle's and the
+    row's temporaries stay in cache, and only these three (N,) arrays are formed (four 8-byte
+    temporaries of the whole scan before, 0.2 GB at 6 M points); each element is computed by
+    the same expressions, in the points' dtype, as over the whole scan."""
+    n = len(points)
+    flat = np.empty(n, dtype=np.int64)
+    rng = np.empty(n, dtype=(points[:0, 1] - axis_yz[0]).dtype)
+    ok = np.empty(n, dtype=bool)
+    for start in range(0, n, _CELL_BLOCK):
+        block = points[start : start + _CELL_BLOCK]
+        rows = slice(start, start + len(block))
+        theta, rng[rows] = polar(block, axis_yz)
+        theta += np.pi
+        q = theta / ba  # not in place: ba is a float64 scalar, which sets the quotient's dtype
+        ia = np.floor(q, out=q).astype(np.int64)
+        ia %= n_a
+        q = block[:, 0] - x0_m
+        q /= bin_x_m
+        ix = np.floor(q, out=q).astype(np.int64)
+        ok[rows] = (ix >= 0) & (ix < n_x)
+        # Integers: the cells of rows outside the image are dropped by the caller.
+        ix *= n_a
+        ix += ia
+        flat[rows] = ix
+    return flat, rng, ok
 
 
 def _bracket_test(
