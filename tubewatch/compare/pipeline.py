@@ -44,6 +44,7 @@ from tubewatch.compare.tube import (
 from tubewatch.io.viewer import ViewerArtefact
 from tubewatch.scan.axis_estimate import estimate_geometry
 from tubewatch.scan.geometry import ScannerGeometry
+from tubewatch.scan.median import median
 from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
 
 
@@ -259,7 +260,7 @@ def _compare(
     )
     cmp_aligned = reg.apply(cmp_cloud.points)
     # The comparison's axis seen in the reference frame (registration moved its points).
-    x_mid = float(np.median(cmp_cloud.points[:, 0]))
+    x_mid = float(median(cmp_cloud.points[:, 0]))
     cmp_model = ScanModel.build(
         cmp_aligned, cmp_geom.mapped(reg.T_reference_comparison, x_mid), det.plane_voxel_m
     )

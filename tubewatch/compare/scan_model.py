@@ -17,6 +17,7 @@ from tubewatch.compare.free_space import FreeSpaceParams, RangeImage, bin_x_for,
 from tubewatch.compare.voxel import Planes, VoxelMap, build_voxel_map, fit_planes
 from tubewatch.scan.geometry import ScannerGeometry
 from tubewatch.scan.lines import LineStructure, line_structure
+from tubewatch.scan.median import median
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,4 +85,4 @@ def noise_sigma(vmap: VoxelMap, line_scan: bool = False) -> float:
     sel = planes.well_defined & (vmap.counts >= 10)
     if not sel.any():
         return 0.01
-    return float(np.median(planes.sigma_m[sel]))
+    return float(median(planes.sigma_m[sel]))

@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 
+from tubewatch.scan.median import median
 from tubewatch.scan.types import finite_rows
 
 
@@ -186,7 +187,7 @@ def fit_circle(
         radius = float(np.sqrt(max(sol[2] + centre @ centre, 0.0)))
         res = np.linalg.norm(yz - centre, axis=1) - radius
         # Wall points lie on the circle; fixtures sit inside it. Keep the outer shell.
-        mad = 1.4826 * float(np.median(np.abs(res[inl]))) + 1e-4
+        mad = 1.4826 * float(median(np.abs(res[inl]))) + 1e-4
         inl = np.abs(res) < max(3 * mad, 0.01)
     return centre, radius, inl
 
@@ -238,7 +239,7 @@ def analyse_tube(
         if okd.sum() >= 3:
             oval[s] = float((d[okd].max() - d[okd].min()) / d[okd].mean())
         box = fit_rectangle(yz, params.side_inlier_m)
-        circle_residual = float(np.median(np.abs(np.linalg.norm(yz - c, axis=1) - r)))
+        circle_residual = float(median(np.abs(np.linalg.norm(yz - c, axis=1) - r)))
         shapes[s] = section_of(circle_residual, box.median_residual_m)
         y_lo, y_hi, z_lo, z_hi = box.sides_m
         width[s], height[s] = y_hi - y_lo, z_hi - z_lo
@@ -313,15 +314,15 @@ def fit_rectangle(
             across = 1 - axis_of[k]
             lo, hi = sides[2 * across], sides[2 * across + 1]
             if not (np.isfinite(lo) and np.isfinite(hi)) or sel.sum() < 20:
-                sides[k] = np.nan if sel.sum() < 20 else float(np.median(yz[sel, axis_of[k]]))
+                sides[k] = np.nan if sel.sum() < 20 else float(median(yz[sel, axis_of[k]]))
                 continue
             bins = np.floor((yz[sel, across] - lo) / max(hi - lo, 1e-6) * 10).astype(int)
             covered = len(np.unique(bins[(bins >= 0) & (bins < 10)]))
-            sides[k] = float(np.median(yz[sel, axis_of[k]])) if covered >= 5 else np.nan
+            sides[k] = float(median(yz[sel, axis_of[k]])) if covered >= 5 else np.nan
     dist = np.stack([np.abs(yz[:, axis_of[k]] - sides[k]) for k in range(4)], axis=1)
     dist[:, ~np.isfinite(sides)] = np.inf
     nearest_m = dist.min(axis=1)
-    residual = float(np.median(nearest_m)) if np.isfinite(nearest_m).any() else float("inf")
+    residual = float(median(nearest_m)) if np.isfinite(nearest_m).any() else float("inf")
     y_lo, y_hi, z_lo, z_hi = (float(v) for v in sides)
     return RectangleFit((y_lo, y_hi, z_lo, z_hi), residual)
 

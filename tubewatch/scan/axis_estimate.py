@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from tubewatch.scan.geometry import ScannerGeometry
 from tubewatch.scan.lines import estimate_line_spacing
+from tubewatch.scan.median import median
 from tubewatch.scan.types import PointCloud, finite_rows
 
 MAX_UNIFORMITY = 0.05
@@ -69,10 +70,10 @@ def _spread(
     s = np.abs(steps)
     s = np.where(s > 1e-9, s, np.nan)
     # Without NaNs nanmedian is median (the same partition and mean), minus its Python loop
-    # over rows.
-    median = np.median if not np.isnan(s).any() else np.nanmedian
-    m = median(s, axis=axis, keepdims=True)
-    mad = median(np.abs(s - m), axis=axis, keepdims=True)
+    # over rows; and median is np.median's values, faster (tubewatch.scan.median).
+    med = median if not np.isnan(s).any() else np.nanmedian
+    m = med(s, axis=axis, keepdims=True)
+    mad = med(np.abs(s - m), axis=axis, keepdims=True)
     m, mad = np.squeeze(m, axis), np.squeeze(mad, axis)
     return mad / np.maximum(m, 1e-12), m
 
@@ -186,9 +187,9 @@ def _refine(
         da, db = a - c, b - c
         ra2, rb2 = np.sum(da**2, axis=1), np.sum(db**2, axis=1)
         step = _wrap(np.arctan2(db[:, 1], db[:, 0]) - np.arctan2(da[:, 1], da[:, 0]))
-        sign = np.sign(np.median(step))
+        sign = np.sign(median(step))
         s = sign * step
-        m = float(np.median(s))
+        m = float(median(s))
         inl = np.abs(s - m) < 0.3 * abs(m)
         if inl.sum() < 50:
             break

@@ -8,6 +8,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import gaussian_filter1d
 
+from tubewatch.scan.median import median
+
 LINE_SPACING_POINTS = 600_000
 """Points of a scan :func:`estimate_line_spacing` looks at."""
 
@@ -87,7 +89,7 @@ def _comb(pts: NDArray[np.float64]) -> tuple[float, float]:
     # One 40 degree sector about the cross-section's middle: a line sweeps it in a ninth of a
     # rotation, so its points there share nearly one x even on a 360 degree scanner.
     # Column by column: the same medians, without a strided (N, 2) copy.
-    c = np.array([np.median(pts[:, 1]), np.median(pts[:, 2])])
+    c = np.array([median(pts[:, 1]), median(pts[:, 2])])
     ang = np.degrees(np.arctan2(pts[:, 2] - c[1], pts[:, 1] - c[0]))
     sector = (np.floor((ang + 180.0) / 40.0).astype(np.int64)) % 9
     best = int(np.argmax(np.bincount(sector, minlength=9)))
@@ -105,6 +107,6 @@ def _comb(pts: NDArray[np.float64]) -> tuple[float, float]:
         return 0.02, 0.0
     in_band = power[band]
     k = int(np.argmax(in_band))
-    median = float(np.median(in_band))
-    strength = float(in_band[k] / median) if median > 0 else float("inf")
+    mid = float(median(in_band))
+    strength = float(in_band[k] / mid) if mid > 0 else float("inf")
     return float(1.0 / freqs[band][k]), strength

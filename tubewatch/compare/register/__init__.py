@@ -42,6 +42,7 @@ from tubewatch.scan.lines import (
     line_spacing_sample,
     line_structure,
 )
+from tubewatch.scan.median import median
 from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
 
 __all__ = [
@@ -317,13 +318,13 @@ def register(
         planes.well_defined_tree(),
     )
     # What of that RMS is misalignment: remove the noise a patch centroid keeps (sigma^2 / n).
-    sigma = float(np.median(planes.sigma_m[planes.well_defined]))
+    sigma = float(median(planes.sigma_m[planes.well_defined]))
     noise_var = float(np.mean(sigma**2 / cmp_patches.counts[full])) if full.any() else 0.0
     alignment_error = float(np.sqrt(max(rmse**2 - noise_var, 0.0))) if np.isfinite(rmse) else rmse
     along_sigma = float("nan")
     if fit is not None:
         sample = apply_transform(T, cmp_ds[:: max(1, len(cmp_ds) // 5000)])
-        along_sigma = float(np.median(fit.sigma_x_at(sample)))
+        along_sigma = float(median(fit.sigma_x_at(sample)))
     on_progress(1.0, "register: done")
     return RegistrationResult(
         T_reference_comparison=T,

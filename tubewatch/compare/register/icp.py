@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from tubewatch.compare.voxel import Planes, VoxelMap, voxel_coords
+from tubewatch.scan.median import median
 from tubewatch.scan.types import ProgressFn
 
 if TYPE_CHECKING:
@@ -238,6 +239,6 @@ def residual_rms(
         return float("nan"), 0
     r = np.einsum("ij,ij->i", normals[idx[ok]], moved[ok] - target[idx[ok]])
     # Inliers: stable structure, not the changes (3 robust sigmas).
-    mad = 1.4826 * np.median(np.abs(r - np.median(r)))
+    mad = 1.4826 * median(np.abs(r - median(r)))
     inl = np.abs(r) <= max(3 * mad, 1e-4)
     return float(np.sqrt(np.mean(r[inl] ** 2))), int(inl.sum())
