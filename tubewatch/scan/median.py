@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 
-def median(a: NDArray[np.floating], axis: int = -1, keepdims: bool = False) -> Any:
+def median(a: NDArray[Any], axis: int = -1, keepdims: bool = False) -> Any:
     """``np.median(a, axis=axis, keepdims=keepdims)`` of a float array (shape (..., n)) along
     its last axis: a numpy scalar for 1-D input, else an array of a's dtype."""
     a = np.asarray(a)
