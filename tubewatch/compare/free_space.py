@@ -228,8 +228,15 @@ def _bracket_test(
         own_x = np.take(mean_x, here)
         left = np.where(own & (own_x <= qx), ix, np.take(prev_x, here - n_a))
         right = np.where(own & (own_x > qx), ix, np.take(next_x, here + n_a))
+        # Where the query is inside (use), ix lies in [1, n_x - 2] and prev_x (next_x) of the
+        # row before (after) it in [-1, ix - 1] ([ix + 1, n_x]): only left can fall off the
+        # start, only right off the end, and |jx - ix| is ix - left or right - ix. The same
+        # tests as the two-sided ones, with half the comparisons.
         for side, jx in enumerate((left, right)):
-            valid = use & (jx >= 0) & (jx < n_x) & (np.abs(jx - ix) <= gap)
+            if side == 0:
+                valid = use & (jx >= 0) & (ix - jx <= gap)
+            else:
+                valid = use & (jx < n_x) & (jx - ix <= gap)
             cell = np.clip(jx, 0, n_x - 1) * n_a + ja
             c = np.where(valid, np.take(counts, cell), 0).astype(np.float64)
             m = np.take(mean_range, cell).astype(np.float64)
