@@ -106,40 +106,30 @@ def build_range_image(
     ba = np.deg2rad(params.range_bin_angle_deg)
     n_x = int(np.ceil((x1_m - x0_m) / bin_x_m)) + 1
     n_a = int(np.ceil(2 * np.pi / ba))
-    # The per-point arrays are (N,) 8-byte arrays, 48 MB each on a 6 M-point scan: each is
-    # formed in place of one it is made from where the dtypes allow, and dropped once used
-    # (the same arithmetic element by element as the expressions written out).
-    theta, rng = polar(points, axis_yz)
-    theta += np.pi
-    q = theta / ba  # not in place: ba is a float64 scalar, which sets the quotient's dtype
-    del theta
-    ia = np.floor(q, out=q).astype(np.int64)
-    ia %= n_a
-    q = points[:, 0] - x0_m
-    q /= bin_x_m
-    ix = np.floor(q, out=q).astype(np.int64)
-    del q
-    ok = (ix >= 0) & (ix < n_x)
+    flat, rng, ok = _cells(points, axis_yz, x0_m, bin_x_m, ba, n_x, n_a)
     x = points[:, 0]
     if not ok.all():  # the pipeline's x range holds every point: no copies then
-        ix, ia, rng, x = ix[ok], ia[ok], rng[ok], x[ok]
-    flat = ix
-    flat *= n_a
-    flat += ia
-    del ix, ia
+        flat, rng, x = flat[ok], rng[ok], x[ok]
+    del ok
     size = n_x * n_a
-    counts = np.bincount(flat, minlength=size).reshape(n_x, n_a)
+    # Counts as int32 from the start (they are stored so): the quotients below are the same
+    # (an int32 count converts to float64 exactly, as an int64 one does), one (X, A) int64
+    # image less.
+    counts = np.bincount(flat, minlength=size).astype(np.int32).reshape(n_x, n_a)
     has = counts > 0
     empty = ~has
 
     def mean_of(weights: NDArray[np.floating]) -> NDArray[np.float32]:
-        """Per cell mean of ``weights``, NaN where empty: the sums divided in place (the image
-        is millions of cells: every full-size temporary costs as much as the arithmetic)."""
+        """Per cell mean of ``weights``, NaN where empty: the float64 quotient rounded to
+        float32 as it is stored (what ``astype`` rounds it to), with no float64 quotient
+        image (the image is millions of cells: every full-size pass costs as much as the
+        arithmetic)."""
         sums = np.bincount(flat, weights=weights, minlength=size).reshape(n_x, n_a)
+        mean = np.empty((n_x, n_a), dtype=np.float32)
         with np.errstate(invalid="ignore", divide="ignore"):
-            np.divide(sums, counts, out=sums)
-        np.copyto(sums, np.nan, where=empty)
-        return sums.astype(np.float32)
+            np.divide(sums, counts, out=mean)
+        np.copyto(mean, np.nan, where=empty)
+        return mean
 
     mean = mean_of(rng)
     del rng
@@ -153,9 +143,47 @@ def build_range_image(
     next_x = np.where(has, rows, np.int32(n_x))
     for i in range(n_x - 2, -1, -1):
         np.minimum(next_x[i + 1], next_x[i], out=next_x[i])
-    return RangeImage(
-        counts.astype(np.int32), mean, mean_x, prev_x, next_x, x0_m, bin_x_m, ba, axis_yz
-    )
+    return RangeImage(counts, mean, mean_x, prev_x, next_x, x0_m, bin_x_m, ba, axis_yz)
+
+
+_CELL_BLOCK = 1 << 16
+
+
+def _cells(
+    points: NDArray[np.floating],
+    axis_yz: tuple[float, float],
+    x0_m: float,
+    bin_x_m: float,
+    ba: np.float64,
+    n_x: int,
+    n_a: int,
+) -> tuple[NDArray[np.int64], NDArray[np.floating], NDArray[np.bool_]]:
+    """Per point (N,): its cell ``row * n_a + angle`` of the range image, its range about the
+    axis and whether its row lies in the image. A block of rows at a time: the angle's and the
+    row's temporaries stay in cache, and only these three (N,) arrays are formed (four 8-byte
+    temporaries of the whole scan before, 0.2 GB at 6 M points); each element is computed by
+    the same expressions, in the points' dtype, as over the whole scan."""
+    n = len(points)
+    flat = np.empty(n, dtype=np.int64)
+    rng = np.empty(n, dtype=(points[:0, 1] - axis_yz[0]).dtype)
+    ok = np.empty(n, dtype=bool)
+    for start in range(0, n, _CELL_BLOCK):
+        block = points[start : start + _CELL_BLOCK]
+        rows = slice(start, start + len(block))
+        theta, rng[rows] = polar(block, axis_yz)
+        theta += np.pi
+        q = theta / ba  # not in place: ba is a float64 scalar, which sets the quotient's dtype
+        ia = np.floor(q, out=q).astype(np.int64)
+        ia %= n_a
+        q = block[:, 0] - x0_m
+        q /= bin_x_m
+        ix = np.floor(q, out=q).astype(np.int64)
+        ok[rows] = (ix >= 0) & (ix < n_x)
+        # Integers: the cells of rows outside the image are dropped by the caller.
+        ix *= n_a
+        ix += ia
+        flat[rows] = ix
+    return flat, rng, ok
 
 
 def _bracket_test(
@@ -188,8 +216,10 @@ def _bracket_test(
     mean_range = image.mean_range_m.ravel()
     prev_x, next_x = image.prev_x.ravel(), image.next_x.ravel()
     row = ix * n_a
+    # (Where c is 0 a line's returns add +0.0 whatever its range says: c where the range
+    # passes, else 0.0, is c's share without testing c > 0 first.)
     for da in range(-int(wa.max()), int(wa.max()) + 1):
-        use = np.abs(da) <= wa
+        use = (np.abs(da) <= wa) & inside
         core = abs(da) <= base
         ja = (ia + da) % n_a
         here = row + ja
@@ -198,19 +228,26 @@ def _bracket_test(
         own_x = np.take(mean_x, here)
         left = np.where(own & (own_x <= qx), ix, np.take(prev_x, here - n_a))
         right = np.where(own & (own_x > qx), ix, np.take(next_x, here + n_a))
+        # Where the query is inside (use), ix lies in [1, n_x - 2] and prev_x (next_x) of the
+        # row before (after) it in [-1, ix - 1] ([ix + 1, n_x]): only left can fall off the
+        # start, only right off the end, and |jx - ix| is ix - left or right - ix. The same
+        # tests as the two-sided ones, with half the comparisons.
         for side, jx in enumerate((left, right)):
-            valid = use & inside & (jx >= 0) & (jx < n_x) & (np.abs(jx - ix) <= gap)
+            if side == 0:
+                valid = use & (jx >= 0) & (ix - jx <= gap)
+            else:
+                valid = use & (jx < n_x) & (jx - ix <= gap)
             cell = np.clip(jx, 0, n_x - 1) * n_a + ja
             c = np.where(valid, np.take(counts, cell), 0).astype(np.float64)
             m = np.take(mean_range, cell).astype(np.float64)
             if not core:
                 # Beyond the base window, where only the axis's uncertainty reaches: any
                 # surface there may be the one this ray would have met.
-                short += np.where(c > 0, np.where(m <= beyond, c, 0.0), 0.0)
+                short += np.where(m <= beyond, c, 0.0)
                 continue
             side_total[side] += c
-            side_through[side] += np.where(c > 0, np.where(m > beyond, c, 0.0), 0.0)
-            reach += np.where(c > 0, np.where(m > short_of, c, 0.0), 0.0)
+            side_through[side] += np.where(m > beyond, c, 0.0)
+            reach += np.where(m > short_of, c, 0.0)
             total_all += c
     enough = (side_total >= params.min_ray_returns).all(axis=0)
     frac = (side_through >= params.min_free_fraction * np.maximum(side_total, 1)).all(axis=0)
@@ -255,6 +292,11 @@ def _rows(
     xsum = np.zeros((q, 2 * J + 1))
     short = np.zeros((q, 2 * J + 1))
     base = _base_bins(image, params)
+    beyond, short_of = rng + tol_m, rng - tol_m  # the same sums in every pass, formed once
+    # Cells by flat index and np.take, as in _bracket_test; a line's returns add +0.0 where
+    # c is 0 whatever its range says (no c > 0 test needed).
+    counts, mean_x = image.counts.ravel(), image.mean_x_m.ravel()
+    mean_range = image.mean_range_m.ravel()
     for da in range(-w_max, w_max + 1):
         use = np.abs(da) <= wa
         core = abs(da) <= base
@@ -262,18 +304,18 @@ def _rows(
         for k, dj in enumerate(range(-J, J + 1)):
             jx = ix + dj
             ok = use & (jx >= 0) & (jx < n_x)
-            jxc = np.clip(jx, 0, n_x - 1)
-            c = np.where(ok, image.counts[jxc, ja], 0).astype(np.float64)
+            cell = np.clip(jx, 0, n_x - 1) * n_a + ja
+            c = np.where(ok, np.take(counts, cell), 0).astype(np.float64)
             if not c.any():
                 continue
-            m = image.mean_range_m[jxc, ja].astype(np.float64)
+            m = np.take(mean_range, cell).astype(np.float64)
             if not core:
-                short[:, k] += np.where(c > 0, np.where(m <= rng + tol_m, c, 0.0), 0.0)
+                short[:, k] += np.where(m <= beyond, c, 0.0)
                 continue
-            mx = np.nan_to_num(image.mean_x_m[jxc, ja].astype(np.float64))
+            mx = np.nan_to_num(np.take(mean_x, cell).astype(np.float64))
             total[:, k] += c
-            through[:, k] += np.where(c > 0, np.where(m > rng + tol_m, c, 0.0), 0.0)
-            reach[:, k] += np.where(c > 0, np.where(m > rng - tol_m, c, 0.0), 0.0)
+            through[:, k] += np.where(m > beyond, c, 0.0)
+            reach[:, k] += np.where(m > short_of, c, 0.0)
             xsum[:, k] += c * mx
     line = total >= 1
     with np.errstate(invalid="ignore", divide="ignore"):
