@@ -73,6 +73,11 @@ class AlongTrackParams(BaseModel):
     """The mount's yaw and pitch, 1 sigma (0.5 degrees: 8.7 mm per m of y or z)."""
     bound_sigmas: float = 3.0
     """Detection's along-track tolerance is this many sigmas of the fit's x uncertainty."""
+    min_scatter: float = 0.5
+    """The fit's covariance is scaled by how the agreeing fixtures scatter against their
+    intervals (chi-square per degree of freedom), but by no less than this. Over the 112 tuning
+    runs (seeds 0-119) whose fit fixed x, the largest |x error| was 2.75 sigmas with 0.5,
+    2.66 with 1.0 (the bound is ``bound_sigmas`` = 3); with no floor, 33."""
 
 
 @dataclass(frozen=True)
@@ -610,7 +615,8 @@ def fit_shifts(measurements: list[Measurement], params: AlongTrackParams) -> Alo
     the weighted least-squares fit of all four terms on them, each fixture weighed by its
     interval (uniform within it), the mover's tolerances acting as Gaussian priors so that
     terms the fixtures do not resolve stay near zero and keep their doubt. The covariance is
-    scaled by how the agreeing fixtures scatter against their intervals. Counts are of
+    scaled by how the agreeing fixtures scatter against their intervals (down to
+    ``min_scatter``). Counts are of
     fixtures: the pieces of one (:attr:`Measurement.tiles`) make one together."""
     vote = np.array([1.0 / m.tiles for m in measurements], dtype=np.float64)
     n = round(float(vote.sum()))
@@ -660,13 +666,15 @@ def fit_shifts(measurements: list[Measurement], params: AlongTrackParams) -> Alo
         inl = again
     dof = max(int(inl.sum()) - 1, 1)
     chi2 = float(np.sum(res[inl] ** 2 / err[inl] ** 2) / dof)
-    # Fixtures that scatter more than their intervals say widen the uncertainty; none earns a
-    # smaller one by agreeing better: the pieces of one fixture share its lines, and agree for
-    # that reason alone.
+    # Fixtures that scatter more than their intervals say widen the uncertainty. Those that
+    # scatter less narrow it, to ``min_scatter`` at most: an interval taken as uniform over its
+    # width and margins overstates where the truth lies (on tuning seeds 0-119 chi-square per
+    # degree of freedom had a median of 0.15), but a dozen fixtures estimate their scatter
+    # poorly, and the pieces of one fixture agree for sharing its lines alone.
     # How much the estimate rests on single fixtures adds to it (:func:`_jackknife`). (Taking
     # the wider of the two instead of their sum, the bound matched the error where intervals
     # are honest, but on the simulator's tuning runs it let more points lie beyond it.)
-    cov = max(chi2, 1.0) * np.linalg.inv(H) + _jackknife(
+    cov = max(chi2, params.min_scatter) * np.linalg.inv(H) + _jackknife(
         X, s, 1.0 / err**2, inl, np.diag(1.0 / prior**2), _groups(measurements)
     )
     agreeing = round(float(vote[inl].sum()))
