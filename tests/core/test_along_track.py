@@ -194,25 +194,26 @@ def test_fixtures_as_good_as_their_intervals_get_a_bound_that_holds_and_is_not_a
 
 def test_fixtures_that_scatter_less_than_their_intervals_narrow_the_bound_to_the_floor() -> None:
     """Intervals that overstate the fixtures' scatter (the truth near each one's middle, as
-    the simulator's runs show: chi-square per degree of freedom about 0.15) narrow the fit's
-    own part of the bound, by the square root of ``min_scatter`` at most; the estimate is the
-    same and the bound still holds the truth."""
+    the simulator's runs show: chi-square per degree of freedom about 0.15) leave the bound
+    as it is by default (``min_scatter`` 1); with a lower floor they narrow the fit's own
+    part of it, by the square root of the floor at most; the estimate is the same and the
+    bound still holds the truth."""
     rng = np.random.default_rng(11)
     pos = np.column_stack(
         [rng.uniform(0, 15, 20), rng.choice([-1.1, 1.1], 20), rng.uniform(0.2, 2.6, 20)]
     )
     s = truth(pos) + rng.normal(0.0, 0.001, 20)
     ms = [Measurement(*p, v - 0.015, v + 0.015) for p, v in zip(pos, s, strict=True)]
-    as_before = fit_shifts(ms, PARAMS.model_copy(update={"min_scatter": 1.0}))
-    fit = fit_shifts(ms, PARAMS)
-    assert PARAMS.min_scatter == 0.5
+    as_before = fit_shifts(ms, PARAMS)
+    floor = PARAMS.model_copy(update={"min_scatter": 0.5})
+    fit = fit_shifts(ms, floor)
     np.testing.assert_array_equal(fit.coefficients, as_before.coefficients)
     probe = np.column_stack(
         [np.linspace(0, 15, 7), np.linspace(-1.1, 1.1, 7), np.linspace(0.2, 2.6, 7)]
     )
     ratio = fit.sigma_x_at(probe) / as_before.sigma_x_at(probe)
     assert np.all(ratio < 0.9), ratio
-    assert np.all(ratio >= np.sqrt(PARAMS.min_scatter) - 1e-12), ratio
+    assert np.all(ratio >= np.sqrt(floor.min_scatter) - 1e-12), ratio
     est = np.column_stack([np.ones(len(probe)), probe - fit.centre]) @ fit.coefficients
     assert np.all(np.abs(est - truth(probe)) <= fit.x_bound_at(probe))
 
