@@ -5,7 +5,8 @@ pipeline does (encoder prior, robust ICP, along-track fit), and every 20th compa
 mapped by the estimate and by the true affine map of the simulation. Reported: the median and
 95th percentile of the error along x, the share of points whose error exceeds the x bound the
 registration itself reports (detection trusts that bound: a point beyond it is where a false
-anomaly can start), and how many fixtures the along-track fit used.
+anomaly can start), the largest error as a share of the bound (how much margin a narrower
+bound would spend), and how many fixtures the along-track fit used.
 
 Tuning seeds by default (this is a diagnostic of the method's own parts); ``--evaluation``
 draws evaluation seeds, which must never be used to choose between variants.
@@ -47,6 +48,8 @@ def run_one(seed: int) -> dict[str, Any]:
         "x_error_p95_abs_m": float(np.percentile(np.abs(err_x), 95)),
         "x_bound_median_m": float(np.nanmedian(bound)),
         "beyond_bound_share": float(np.mean(np.abs(err_x) > bound)),
+        # How close the run came to its bound: the margin a narrower bound would spend.
+        "x_error_over_bound_max": float(np.nanmax(np.abs(err_x) / bound)),
         "fixed": bool(fit is not None and fit.fixed),
         "fixtures": 0 if fit is None else fit.n_measurements,
         "agreeing": 0 if fit is None else fit.n_inliers,
@@ -69,7 +72,8 @@ def main() -> None:
             f"{r['line_spacing_m'] * 1000:5.1f} mm: x error median "
             f"{r['x_error_median_m'] * 1000:+6.1f} mm, p95 {r['x_error_p95_abs_m'] * 1000:5.1f} "
             f"mm, bound {r['x_bound_median_m'] * 1000:5.1f} mm, beyond it "
-            f"{r['beyond_bound_share']:.1%}; fixtures {r['agreeing']}/{r['fixtures']}"
+            f"{r['beyond_bound_share']:.1%} (largest error {r['x_error_over_bound_max']:.2f} of "
+            f"it); fixtures {r['agreeing']}/{r['fixtures']}"
             f"{'' if r['fixed'] else ' (x kept the encoder)'}",
             flush=True,
         )
@@ -78,6 +82,13 @@ def main() -> None:
         f"runs with points beyond their x bound: {len(beyond)} of {len(records)}"
         + "".join(f"; seed {r['seed']} {r['beyond_bound_share']:.1%}" for r in beyond)
     )
+    ratios = sorted(r["x_error_over_bound_max"] for r in records if r["fixed"])
+    if ratios:
+        print(
+            f"largest |x error| over the bound, runs whose fit fixed x ({len(ratios)}): median "
+            f"{np.median(ratios):.2f}, 90th percentile {np.percentile(ratios, 90):.2f}, max "
+            f"{ratios[-1]:.2f}"
+        )
     print(f"(core fingerprint {core_fingerprint()})")
     if args.out:
         args.out.write_text(json.dumps({"records": records}, indent=2) + "\n")
