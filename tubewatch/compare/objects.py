@@ -125,8 +125,11 @@ class Grouping:
     @cached_property
     def members(self) -> list[NDArray[np.intp]]:
         """Per group, the indices of its points in ascending order (one sort for all groups,
-        not a pass over every point per group)."""
-        order = np.argsort(self.labels, kind="stable")
+        not a pass over every point per group). Only the grouped points are sorted: the
+        stable sort of the whole cloud's labels puts the -1s first and then these, in the same
+        order (a 6 M-point scan's labels are nearly all -1)."""
+        grouped = np.flatnonzero(self.labels >= 0)
+        order = np.take(grouped, np.argsort(self.labels[grouped], kind="stable"))
         bounds = np.searchsorted(self.labels[order], np.arange(self.n_groups + 1))
         return [order[bounds[g] : bounds[g + 1]] for g in range(self.n_groups)]
 
@@ -462,10 +465,16 @@ def _present_nearby(group: _Group, other: NDArray[np.float64], params: ObjectPar
     """
     lo, hi = group.bbox
     grow = np.array([params.pair_distance_m, 0.01, 0.01])
-    sel = np.all((other >= lo - grow) & (other <= hi + grow), axis=1)
+    box_lo, box_hi = lo - grow, hi + grow
+    # x first, column by column: the box is a few decimetres of a scan many metres long, so
+    # the full (N, 3) test runs on the few rows within its x range (the same rows, in order).
+    x = other[:, 0]
+    rows = np.flatnonzero((x >= box_lo[0]) & (x <= box_hi[0]))
+    inside = np.take(other, rows, axis=0)
+    sel = np.all((inside >= box_lo) & (inside <= box_hi), axis=1)
     if not sel.any():
         return False
-    near = other[sel]
+    near = inside[sel]
     # The footprint across the tube must be covered, not just touched by a wall behind it.
     yz_lo, yz_hi = near[:, 1:].min(axis=0), near[:, 1:].max(axis=0)
     span = np.maximum(hi[1:] - lo[1:], 0.01)

@@ -206,9 +206,17 @@ def analyse_tube(
     x0, x1 = float(pts[:, 0].min()), float(pts[:, 0].max())
     n_steps = max(1, int(np.floor((x1 - x0) / params.step_m)))
     edges = x0 + np.arange(n_steps + 1) * (x1 - x0) / n_steps
-    step = np.clip(np.searchsorted(edges, pts[:, 0], side="right") - 1, 0, n_steps - 1)
-    order = np.argsort(step, kind="stable")
-    bounds = np.searchsorted(step[order], np.arange(n_steps + 1))
+    step = np.searchsorted(edges, pts[:, 0], side="right")
+    step -= 1
+    np.clip(step, 0, n_steps - 1, out=step)
+    # A stable sort is one order whatever the key's dtype: on 16-bit keys numpy's is a radix
+    # sort (the steps are few), several times faster than on int64 ones. Each step's bounds
+    # are the counts of the steps before it, which is where searchsorted finds them.
+    key = step.astype(np.uint16) if n_steps <= 1 << 16 else step
+    order = np.argsort(key, kind="stable")
+    del key
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(step, minlength=n_steps))])
+    del step
     centres = np.full((n_steps, 2), np.nan)
     diam = np.full(n_steps, np.nan)
     oval = np.full(n_steps, np.nan)
