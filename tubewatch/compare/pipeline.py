@@ -221,8 +221,10 @@ def _compare(
     side: ThreadPoolExecutor,
 ) -> ComparisonResult:
     """:func:`compare`, with a second thread ``side`` for work that needs nothing of the steps
-    beside it: the comparison's axis while the reference's is estimated, the tube's profile
-    while the scans are compared. numpy releases the GIL in its large kernels,
+    beside it: the comparison's axis while the reference's is estimated; each scan's line
+    structure while its plane map is built, and its noise after; the reference's fixtures and
+    the comparison's patches while registration fits; the tube's profile while the scans are
+    compared. numpy releases the GIL in its large kernels,
     so on two cores such work costs little time; each piece computes exactly what it computes
     alone. ``timings_s["tube"]`` is the profile's own time, alongside the other steps."""
     timings: dict[str, float] = {}
@@ -243,7 +245,7 @@ def _compare(
     # 1. The reference as the stages see it: its plane map serves registration and detection.
     t = time.perf_counter()
     det = params.detection
-    ref_model = ScanModel.build(ref, ref_geom, det.plane_voxel_m)
+    ref_model = ScanModel.build(ref, ref_geom, det.plane_voxel_m, side=side)
 
     # 2. Align the comparison to the reference: encoder prior, robust ICP, fixtures along x.
     reg = register(
@@ -257,12 +259,16 @@ def _compare(
         reference_lines=ref_model.lines,
         reference_points=ref_model.points,
         on_progress=lambda f, s: on_progress(0.45 * f, s),
+        side=side,
     )
     cmp_aligned = reg.apply(cmp_cloud.points)
     # The comparison's axis seen in the reference frame (registration moved its points).
     x_mid = float(median(cmp_cloud.points[:, 0]))
     cmp_model = ScanModel.build(
-        cmp_aligned, cmp_geom.mapped(reg.T_reference_comparison, x_mid), det.plane_voxel_m
+        cmp_aligned,
+        cmp_geom.mapped(reg.T_reference_comparison, x_mid),
+        det.plane_voxel_m,
+        side=side,
     )
     timings["register"] = time.perf_counter() - t
 

@@ -8,6 +8,7 @@ detection direction reads it).
 
 from __future__ import annotations
 
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -18,6 +19,7 @@ from tubewatch.compare.voxel import Planes, VoxelMap, build_voxel_map, fit_plane
 from tubewatch.scan.geometry import ScannerGeometry
 from tubewatch.scan.lines import LineStructure, line_structure
 from tubewatch.scan.median import median
+from tubewatch.scan.types import run_beside
 
 
 @dataclass(frozen=True, eq=False)
@@ -33,7 +35,8 @@ class ScanModel:
     points: NDArray[np.float64]
     geometry: ScannerGeometry
     planes: VoxelMap
-    noise_sigma_m: float
+    noise: Future[float]
+    """The noise, found beside the stages that do not read it (:attr:`noise_sigma_m`)."""
     lines: LineStructure
 
     @classmethod
@@ -44,8 +47,13 @@ class ScanModel:
         plane_voxel_m: float,
         *,
         planes: VoxelMap | None = None,
+        side: Executor | None = None,
     ) -> ScanModel:
+        """The model of a scan's points (N, 3), metres. ``side``: a second thread, on which
+        the line structure is found while the plane map is built here, and the noise (a plane
+        fit of the whole map) while the caller goes on; each the same values as found here."""
         pts = np.asarray(points, dtype=np.float64)
+        lines_later = run_beside(side, line_structure, pts)
         vmap = (
             planes
             if planes is not None
@@ -54,8 +62,15 @@ class ScanModel:
                 point_voxel=np.zeros(0, np.intp),
             )
         )
-        lines = line_structure(pts)
-        return cls(pts, geometry, vmap, noise_sigma(vmap, lines.is_line_scan), lines)
+        lines = lines_later.result()
+        noise = run_beside(side, noise_sigma, vmap, lines.is_line_scan)
+        return cls(pts, geometry, vmap, noise, lines)
+
+    @property
+    def noise_sigma_m(self) -> float:
+        """The sensor's noise along surface normals (metres): :func:`noise_sigma` of the
+        plane map."""
+        return self.noise.result()
 
     @property
     def axis_yz_m(self) -> tuple[float, float]:

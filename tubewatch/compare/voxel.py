@@ -8,6 +8,7 @@ per-point Python.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -66,6 +67,12 @@ class VoxelMap:
     detection share one reference map."""
     _dense: list[_DenseIndex | None] = field(default_factory=list, repr=False)
     """The dense index of :meth:`dense_index`, once built ([None]: the box is too large)."""
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    """Held while the dense index is built and while the caches are read or written: a scan
+    model fits its planes beside registration, which may ask for the same ones."""
+    _fitting: dict[tuple[int, bool, bool], threading.Lock] = field(default_factory=dict, repr=False)
+    """A lock per plane fit, held while it runs: a second caller of the same fit waits for
+    the first and reads its planes; other fits of the map run meanwhile."""
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -81,9 +88,10 @@ class VoxelMap:
         """The map's voxels in a dense box (built once; None when the box would be too large
         or the map is empty): the lookups of registration and detection then cost one gather
         instead of a binary search over the keys."""
-        if not self._dense:
-            self._dense.append(_DenseIndex.of(self.coords) if len(self.keys) else None)
-        return self._dense[0]
+        with self._lock:
+            if not self._dense:
+                self._dense.append(_DenseIndex.of(self.coords) if len(self.keys) else None)
+            return self._dense[0]
 
     def lookup_coords(self, coords: NDArray[np.int64]) -> NDArray[np.intp]:
         """Voxel index of each voxel (N, 3) int64, -1 where empty: :meth:`lookup` of
@@ -344,12 +352,13 @@ def fit_planes(
     if vmap.covariances is None:
         raise ValueError("fit_planes needs a voxel map built with covariances")
     key = (min_points, pooled, line_scan)
-    cached = vmap.plane_cache.get(key)
-    if cached is not None:
+    with vmap._lock:
+        fitting = vmap._fitting.setdefault(key, threading.Lock())
+    with fitting:
+        cached = vmap.plane_cache.get(key)
+        if cached is None:
+            cached = vmap.plane_cache[key] = _fit_planes(vmap, min_points, pooled, line_scan)
         return cached
-    planes = _fit_planes(vmap, min_points, pooled, line_scan)
-    vmap.plane_cache[key] = planes
-    return planes
 
 
 _FACING_X = 0.9

@@ -8,8 +8,9 @@ kept *local* (float32 loses millimetres far from the origin); ``origin`` places 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
-from typing import Annotated
+from typing import Annotated, ParamSpec, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +22,23 @@ ProgressFn = Callable[[float, str], None]
 
 def no_progress(fraction: float, stage: str) -> None:
     """The do-nothing progress callback (tests and library callers pass nothing)."""
+
+
+_P = ParamSpec("_P")
+_T = TypeVar("_T")
+
+
+def run_beside(
+    side: Executor | None, fn: Callable[_P, _T], *args: _P.args, **kwargs: _P.kwargs
+) -> Future[_T]:
+    """``fn(*args, **kwargs)`` on the executor ``side`` (a second thread for work that needs
+    nothing of the steps beside it), or here and now when there is none: either way the same
+    computation, whose result the returned future holds."""
+    if side is not None:
+        return side.submit(fn, *args, **kwargs)
+    done: Future[_T] = Future()
+    done.set_result(fn(*args, **kwargs))
+    return done
 
 
 Matrix4 = tuple[

@@ -14,6 +14,7 @@ FPFH + RANSAC (:mod:`.global_init`) remains the fallback when no prior exists.
 
 from __future__ import annotations
 
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import TypedDict
@@ -43,7 +44,7 @@ from tubewatch.scan.lines import (
     line_structure,
 )
 from tubewatch.scan.median import median
-from tubewatch.scan.types import PointCloud, ProgressFn, no_progress
+from tubewatch.scan.types import PointCloud, ProgressFn, no_progress, run_beside
 
 __all__ = [
     "OUTDOOR_SCAN_PARAMS",
@@ -223,6 +224,7 @@ def register(
     reference_lines: LineStructure | None = None,
     reference_points: NDArray[np.float64] | None = None,
     on_progress: ProgressFn = no_progress,
+    side: Executor | None = None,
 ) -> RegistrationResult:
     """Align ``comparison`` to ``reference``.
 
@@ -234,6 +236,8 @@ def register(
     reference_lines: the reference's line structure, when the caller has it already.
     reference_points: the reference's finite points as float64, when the caller has them
         already (the pipeline's scan model: a second copy of a 6 M-point scan is 144 MB).
+    side: a second thread for what does not depend on the fit (the reference's fixtures, the
+        comparison's patches), found there while ICP runs here: the same values either way.
     """
     ref = (
         reference.finite().points.astype(np.float64)
@@ -256,6 +260,14 @@ def register(
         reference_map = build_voxel_map(ref, params.voxel_size_m, with_covariance=True)
     lines = line_structure(ref) if reference_lines is None else reference_lines
     spacing_ref = lines.spacing_m
+    at = params.along_track
+    # Beside the fit: the reference's fixtures, which the along-track steps read (from the
+    # start), and the comparison's patches in its own frame, which the residual at the end
+    # reads (beside the last ICP, whose sources are few: not beside an along-track step,
+    # whose passes over the whole scan would add their temporaries to the patches').
+    fixtures_later = (
+        run_beside(side, reference_fixtures, ref, at, spacing_ref) if at is not None else None
+    )
     pooled = spacing_ref > params.pooled_planes_above_spacing_m
     planes = fit_planes(reference_map, min_points=4, pooled=pooled, line_scan=lines.is_line_scan)
     if int(planes.well_defined.sum()) < 50:
@@ -268,10 +280,10 @@ def register(
     # weighs as much as a full one. A uniform draw keeps the noise zero-mean.
     cmp_ds = _subsample(cmp, params.max_source_points, 3)
 
-    at = params.along_track
-    if at is None:
+    if at is None or fixtures_later is None:
         # 1. Robust ICP from the prior on everything (no tube: nothing to fix x with).
         on_progress(0.15, "register: icp")
+        patches_later = run_beside(side, build_voxel_map, cmp, params.voxel_size_m)
         icp = robust_icp(reference_map, planes, cmp_ds, T_init, params, on_progress)
         T, degenerate, fit = icp.T, icp.degenerate, None
     else:
@@ -292,10 +304,11 @@ def register(
         )
         # 2. The axis from the fixtures; 3. the cross-section again with every surface, now
         # that fixtures meet their own counterparts; 4. the axis once more.
-        ctx = _AlongTrackContext(ref, cmp, T_init, at, spacing_ref)
+        ctx = _AlongTrackContext(ref, cmp, T_init, at, spacing_ref, fixtures_later.result())
         T, fit = ctx.step(icp.T)
         on_progress(0.6, "register: icp")
         again = params.model_copy(update={"max_iterations": 12})
+        patches_later = run_beside(side, build_voxel_map, cmp, params.voxel_size_m)
         icp = robust_icp(reference_map, planes, cmp_ds, T, again, no_progress)
         on_progress(0.85, "register: along-track")
         T, fit = ctx.step(icp.T)
@@ -308,7 +321,7 @@ def register(
 
     # 3. How well stable structure agrees: RMS point-to-plane residual of 5 cm patch centroids
     # (sensor noise averaged down; changes trimmed as outliers).
-    cmp_patches = build_voxel_map(cmp, params.voxel_size_m)
+    cmp_patches = patches_later.result()
     full = cmp_patches.counts >= 5
     rmse, n_in = residual_rms(
         planes.centres[planes.well_defined],
@@ -346,18 +359,16 @@ def register(
 
 @dataclass(frozen=True)
 class _AlongTrackContext:
-    """What the along-track step needs beyond the current transform."""
+    """What the along-track step needs beyond the current transform; ``fixtures``: the
+    reference's (:func:`reference_fixtures` of ref, params and its line spacing), the same at
+    every step."""
 
     ref: NDArray[np.float64]
     cmp: NDArray[np.float64]
     T_prior: NDArray[np.float64]
     params: AlongTrackParams
     reference_line_spacing_m: float
-
-    @cached_property
-    def fixtures(self) -> ReferenceFixtures:
-        """The reference's fixtures, the same at every step."""
-        return reference_fixtures(self.ref, self.params, self.reference_line_spacing_m)
+    fixtures: ReferenceFixtures
 
     @cached_property
     def line_spacing_points(self) -> NDArray[np.float64]:
