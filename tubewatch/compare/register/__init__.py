@@ -33,6 +33,7 @@ from tubewatch.compare.register.along_track import (
     on_background,
     reference_fixtures,
     shifts_of_structure,
+    structure_rows,
 )
 from tubewatch.compare.register.global_init import fpfh_ransac
 from tubewatch.compare.register.icp import apply_transform, residual_rms, robust_icp
@@ -371,6 +372,11 @@ class _AlongTrackContext:
     fixtures: ReferenceFixtures
 
     @cached_property
+    def structure_rows(self) -> NDArray[np.float64]:
+        """The comparison's points :func:`comparison_structure` samples, gathered once."""
+        return structure_rows(self.cmp, 2)
+
+    @cached_property
     def line_spacing_points(self) -> NDArray[np.float64]:
         """The comparison's points :func:`estimate_line_spacing` looks at, gathered once."""
         sample = line_spacing_sample(len(self.cmp))
@@ -385,7 +391,7 @@ class _AlongTrackContext:
         fit = fit_shifts(
             shifts_of_structure(
                 self.fixtures,
-                comparison_structure(self.cmp, self.fixtures, self.params, T),
+                comparison_structure(self.structure_rows, self.fixtures, self.params, T),
                 self.params,
                 self.reference_line_spacing_m,
                 estimate_line_spacing(apply_transform(T, for_spacing)),

@@ -261,6 +261,14 @@ def _sample_index(n: int, n_max: int, seed: int) -> NDArray[np.int64] | None:
     return np.random.default_rng(seed).integers(0, n, n_max)
 
 
+def structure_rows(points: NDArray[np.float64], seed: int) -> NDArray[np.float64]:
+    """The rows (K, 3) of points (N, 3) that ``structure_points(points, ..., seed=seed)``
+    samples (all of them up to ``_STRUCTURE_SAMPLE``), gathered in its order: what it finds
+    among them is what it finds among points, with no pass over the whole scan (the sample
+    is a quarter of a 6 M-point scan). Gather once, read at every step."""
+    return _subsample(points, _STRUCTURE_SAMPLE, seed)
+
+
 def _subsample(points: NDArray[np.float64], n_max: int, seed: int) -> NDArray[np.float64]:
     idx = _sample_index(len(points), n_max, seed)
     # np.take: the same rows as points[idx], gathered several times faster.
@@ -396,10 +404,10 @@ def reference_fixtures(
 
     s_r = reference_line_spacing_m
     # The background of a 1.5 M-point sample of the reference (a sample of that, in fact),
-    # and the sample's structure off it.
-    sample = _sample_index(len(ref), _STRUCTURE_SAMPLE, 1)
-    background = background_cells(ref if sample is None else np.take(ref, sample, axis=0), params)
-    R = structure_points(ref, background, params, _STRUCTURE_SAMPLE, 1)
+    # and the sample's structure off it: the rows gathered once for both.
+    rows = structure_rows(ref, 1)
+    background = background_cells(rows, params)
+    R = structure_points(rows, background, params, _STRUCTURE_SAMPLE, 1)
     if len(R) < 12:
         empty = np.zeros(0, np.intp)
         return ReferenceFixtures(background, R, 0, R, np.zeros((0, 2), np.int64), empty, empty)
@@ -449,7 +457,8 @@ def comparison_structure(
     T: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """(K, 3) the comparison's dense structure off the reference's background, from a sample
-    of ``apply_transform(T, cmp)`` (T None: cmp as it is), in the reference frame."""
+    of ``apply_transform(T, cmp)`` (T None: cmp as it is), in the reference frame. The same of
+    ``structure_rows(cmp, 2)`` as of cmp (callers at several T gather those once)."""
     return structure_points(cmp, fixtures.background, params, _STRUCTURE_SAMPLE, 2, T)
 
 
