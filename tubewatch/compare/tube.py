@@ -217,6 +217,19 @@ def analyse_tube(
     del key
     bounds = np.concatenate([[0], np.cumsum(np.bincount(step, minlength=n_steps))])
     del step
+    # Each step's points, thinned before gathering (the same points), copied out of the order
+    # so that it goes now: (N,) intp, 48 MB a 6 M-point scan, held through the fits below
+    # (beside detection's peak) for the few thousand indices they read. None: too few points.
+    picks: list[NDArray[np.intp] | None] = []
+    for s in range(n_steps):
+        part = order[bounds[s] : bounds[s + 1]]
+        if len(part) < params.min_points:
+            picks.append(None)
+            continue
+        if len(part) > 20000:
+            part = part[:: len(part) // 20000]
+        picks.append(part.copy())
+    del order, part  # the last slice is a view of the order: it would keep it
     centres = np.full((n_steps, 2), np.nan)
     diam = np.full(n_steps, np.nan)
     oval = np.full(n_steps, np.nan)
@@ -225,12 +238,9 @@ def analyse_tube(
     height = np.full(n_steps, np.nan)
     box_centres = np.full((n_steps, 2), np.nan)
     shapes = np.full(n_steps, "", dtype=object)
-    for s in range(n_steps):
-        sel = order[bounds[s] : bounds[s + 1]]
-        if len(sel) < params.min_points:
+    for s, sel in enumerate(picks):
+        if sel is None:
             continue
-        if len(sel) > 20000:
-            sel = sel[:: len(sel) // 20000]  # thin before gathering: the same points
         yz = pts[sel, 1:]
         c, r, inl = fit_circle(yz)
         res = np.linalg.norm(yz[inl] - c, axis=1) - r
