@@ -27,6 +27,7 @@ missing or moved out.
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import Executor
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +38,7 @@ from scipy.spatial import cKDTree
 from tubewatch.compare.free_space import FreeSpaceParams, free_space_test, next_line_x, polar
 from tubewatch.compare.scan_model import ScanModel
 from tubewatch.compare.voxel import VoxelMap, build_voxel_map, voxel_coords
+from tubewatch.scan.types import run_beside
 
 XBound = Callable[[NDArray[np.float64]], NDArray[np.float64]]
 """How far registration's x may be off (metres) at points (K, 3) of the reference frame."""
@@ -135,8 +137,11 @@ def detect_direction(
     registration_error_m: float,
     params: DetectionParams,
     x_bound: XBound | None = None,
+    side: Executor | None = None,
 ) -> DirectionResult:
-    """Test the points of scan A against scan B (both in the reference frame)."""
+    """Test the points of scan A against scan B (both in the reference frame). ``side``: a
+    second thread, on which A's deviations are measured while the free-space test runs here
+    (the same values either way)."""
     vox_a = build_voxel_map(a.points, params.voxel_size_m, with_covariance=False)
     centroids = vox_a.means
     tol = tolerance(centroids, vox_a.counts.astype(np.float64), a, b, registration_error_m, params)
@@ -149,6 +154,10 @@ def detect_direction(
     _, rng = polar(centroids, b.axis_yz_m)
     extra = params.free_space.axis_sigmas * b.geometry.axis_sigma_m / np.maximum(rng, 0.05)
     image = b.range_image(*x_range, params.free_space)
+    # Beside the test, which reads the image and A's patches: the deviation of every point
+    # of A (a pass over them, with little memory of its own). Not beside the image's build,
+    # the direction's peak of memory.
+    deviation_later = run_beside(side, _deviation_to_planes, a.points, vox_a, b, params)
     test, min_extent = line_gap(b, params.free_space)
     changed_v, visible_v = free_space_test(
         centroids, tol, bound, image, test, extra_window_rad=extra
@@ -163,7 +172,7 @@ def detect_direction(
         # no (N,) float64 temporary (48 MB a 6 M-point scan).
         line_after = after_v.astype(np.float32)[vox_a.point_voxel]
     del image  # B's range image (0.1 GB on a 6 M-point scan) is not read beyond here
-    deviation = _deviation_to_planes(a.points, vox_a, b, params)
+    deviation = deviation_later.result()
     return DirectionResult(
         deviation_m=deviation,
         changed=changed_v[vox_a.point_voxel],
@@ -200,11 +209,12 @@ def detect_changes(
     *,
     registration_error_m: float = 0.0,
     x_bound: XBound | None = None,
+    side: Executor | None = None,
 ) -> ChangeResult:
     """Both-way change detection between two scan models in the reference frame (the
     comparison's points already aligned). registration_error_m: the alignment's error on
     stable structure (enters the LoD); x_bound: how far registration's x may be off at points
-    of the reference frame (m)."""
+    of the reference frame (m); side: a second thread (see :func:`detect_direction`)."""
     ref, cmp = reference.points, comparison.points
     x_range = (
         float(min(ref[:, 0].min(), cmp[:, 0].min())) - 0.05,
@@ -214,10 +224,10 @@ def detect_changes(
     # faster on a loaded two-core machine and held both directions' range images and patches
     # at once (peak memory 0.15-0.35 GB higher on a 1.9 M-point pair).
     appeared = detect_direction(
-        comparison, reference, x_range, registration_error_m, params, x_bound
+        comparison, reference, x_range, registration_error_m, params, x_bound, side
     )
     missing = detect_direction(
-        reference, comparison, x_range, registration_error_m, params, x_bound
+        reference, comparison, x_range, registration_error_m, params, x_bound, side
     )
     return ChangeResult(
         comparison=appeared,

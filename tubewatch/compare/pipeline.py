@@ -224,9 +224,10 @@ def _compare(
     beside it: the comparison's axis while the reference's is estimated; each scan's line
     structure while its plane map is built, and its noise after; the reference's fixtures and
     the comparison's patches while registration fits; the tube's profile while the scans are
-    compared. numpy releases the GIL in its large kernels,
-    so on two cores such work costs little time; each piece computes exactly what it computes
-    alone. ``timings_s["tube"]`` is the profile's own time, alongside the other steps."""
+    compared, and each direction's deviations while its free-space test runs. numpy releases
+    the GIL in its large kernels, so on two cores such work costs little time; each piece
+    computes exactly what it computes alone. ``timings_s["tube"]`` is the profile's own time,
+    alongside the other steps."""
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     ref_cloud = reference.finite()
@@ -288,7 +289,12 @@ def _compare(
 
     profile_later = side.submit(tube_profile, ref_model.points)
     changes = detect_changes(
-        ref_model, cmp_model, det, registration_error_m=_reg_error(reg), x_bound=reg.x_bound_at
+        ref_model,
+        cmp_model,
+        det,
+        registration_error_m=_reg_error(reg),
+        x_bound=reg.x_bound_at,
+        side=side,
     )
     timings["detect"] = time.perf_counter() - t
     # Beyond detection only the points and line spacings of the models are read: the rest
