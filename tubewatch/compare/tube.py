@@ -172,6 +172,14 @@ class TubeProfile:
         }
 
 
+def _row_norms(d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.linalg.norm(d, axis=1)`` of rows (N, 2): the same squares, summed in the same
+    order, column by column (numpy's reduction over rows of two is several times slower)."""
+    sq = d * d
+    norms: NDArray[np.float64] = np.sqrt(sq[:, 0] + sq[:, 1])
+    return norms
+
+
 def fit_circle(
     yz: NDArray[np.float64], iterations: int = 4
 ) -> tuple[NDArray[np.float64], float, NDArray[np.bool_]]:
@@ -181,11 +189,11 @@ def fit_circle(
     for _ in range(iterations):
         p = yz[inl]
         A = np.column_stack([2 * p, np.ones(len(p))])
-        b = (p**2).sum(axis=1)
+        b = p[:, 0] ** 2 + p[:, 1] ** 2  # (p**2).sum(axis=1), column by column
         sol, *_ = np.linalg.lstsq(A, b, rcond=None)
         centre = sol[:2]
         radius = float(np.sqrt(max(sol[2] + centre @ centre, 0.0)))
-        res = np.linalg.norm(yz - centre, axis=1) - radius
+        res = _row_norms(yz - centre) - radius
         # Wall points lie on the circle; fixtures sit inside it. Keep the outer shell.
         mad = 1.4826 * float(median(np.abs(res[inl]))) + 1e-4
         inl = np.abs(res) < max(3 * mad, 0.01)
@@ -243,10 +251,12 @@ def analyse_tube(
             continue
         yz = pts[sel, 1:]
         c, r, inl = fit_circle(yz)
-        res = np.linalg.norm(yz[inl] - c, axis=1) - r
+        # Every point's distance from the centre, once: row by row the inliers' are the same.
+        dist = _row_norms(yz - c)
+        rad = dist[inl]
+        res = rad - r
         centres[s], diam[s], rms[s] = c, 2 * r, float(np.sqrt(np.mean(res**2)))
         ang = np.arctan2(yz[inl, 1] - c[1], yz[inl, 0] - c[0])
-        rad = np.linalg.norm(yz[inl] - c, axis=1)
         sector = np.floor((ang + np.pi) / (2 * np.pi) * params.sectors).astype(int) % params.sectors
         cnt = np.bincount(sector, minlength=params.sectors)
         mean_r = np.bincount(sector, weights=rad, minlength=params.sectors) / np.maximum(cnt, 1)
@@ -257,7 +267,7 @@ def analyse_tube(
         if okd.sum() >= 3:
             oval[s] = float((d[okd].max() - d[okd].min()) / d[okd].mean())
         box = fit_rectangle(yz, params.side_inlier_m)
-        circle_residual = float(median(np.abs(np.linalg.norm(yz - c, axis=1) - r)))
+        circle_residual = float(median(np.abs(dist - r)))
         shapes[s] = section_of(circle_residual, box.median_residual_m)
         y_lo, y_hi, z_lo, z_hi = box.sides_m
         width[s], height[s] = y_hi - y_lo, z_hi - z_lo
