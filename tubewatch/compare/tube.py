@@ -172,6 +172,14 @@ class TubeProfile:
         }
 
 
+def _row_norms(d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.linalg.norm(d, axis=1)`` of rows (N, 2): the same squares, summed in the same
+    order, column by column (numpy's reduction over rows of two is several times slower)."""
+    sq = d * d
+    norms: NDArray[np.float64] = np.sqrt(sq[:, 0] + sq[:, 1])
+    return norms
+
+
 def fit_circle(
     yz: NDArray[np.float64], iterations: int = 4
 ) -> tuple[NDArray[np.float64], float, NDArray[np.bool_]]:
@@ -181,11 +189,11 @@ def fit_circle(
     for _ in range(iterations):
         p = yz[inl]
         A = np.column_stack([2 * p, np.ones(len(p))])
-        b = (p**2).sum(axis=1)
+        b = p[:, 0] ** 2 + p[:, 1] ** 2  # (p**2).sum(axis=1), column by column
         sol, *_ = np.linalg.lstsq(A, b, rcond=None)
         centre = sol[:2]
         radius = float(np.sqrt(max(sol[2] + centre @ centre, 0.0)))
-        res = np.linalg.norm(yz - centre, axis=1) - radius
+        res = _row_norms(yz - centre) - radius
         # Wall points lie on the circle; fixtures sit inside it. Keep the outer shell.
         mad = 1.4826 * float(median(np.abs(res[inl]))) + 1e-4
         inl = np.abs(res) < max(3 * mad, 0.01)
@@ -206,9 +214,30 @@ def analyse_tube(
     x0, x1 = float(pts[:, 0].min()), float(pts[:, 0].max())
     n_steps = max(1, int(np.floor((x1 - x0) / params.step_m)))
     edges = x0 + np.arange(n_steps + 1) * (x1 - x0) / n_steps
-    step = np.clip(np.searchsorted(edges, pts[:, 0], side="right") - 1, 0, n_steps - 1)
-    order = np.argsort(step, kind="stable")
-    bounds = np.searchsorted(step[order], np.arange(n_steps + 1))
+    step = np.searchsorted(edges, pts[:, 0], side="right")
+    step -= 1
+    np.clip(step, 0, n_steps - 1, out=step)
+    # A stable sort is one order whatever the key's dtype: on 16-bit keys numpy's is a radix
+    # sort (the steps are few), several times faster than on int64 ones. Each step's bounds
+    # are the counts of the steps before it, which is where searchsorted finds them.
+    key = step.astype(np.uint16) if n_steps <= 1 << 16 else step
+    order = np.argsort(key, kind="stable")
+    del key
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(step, minlength=n_steps))])
+    del step
+    # Each step's points, thinned before gathering (the same points), copied out of the order
+    # so that it goes now: (N,) intp, 48 MB a 6 M-point scan, held through the fits below
+    # (beside detection's peak) for the few thousand indices they read. None: too few points.
+    picks: list[NDArray[np.intp] | None] = []
+    for s in range(n_steps):
+        part = order[bounds[s] : bounds[s + 1]]
+        if len(part) < params.min_points:
+            picks.append(None)
+            continue
+        if len(part) > 20000:
+            part = part[:: len(part) // 20000]
+        picks.append(part.copy())
+    del order, part  # the last slice is a view of the order: it would keep it
     centres = np.full((n_steps, 2), np.nan)
     diam = np.full(n_steps, np.nan)
     oval = np.full(n_steps, np.nan)
@@ -217,18 +246,17 @@ def analyse_tube(
     height = np.full(n_steps, np.nan)
     box_centres = np.full((n_steps, 2), np.nan)
     shapes = np.full(n_steps, "", dtype=object)
-    for s in range(n_steps):
-        sel = order[bounds[s] : bounds[s + 1]]
-        if len(sel) < params.min_points:
+    for s, sel in enumerate(picks):
+        if sel is None:
             continue
-        if len(sel) > 20000:
-            sel = sel[:: len(sel) // 20000]  # thin before gathering: the same points
         yz = pts[sel, 1:]
         c, r, inl = fit_circle(yz)
-        res = np.linalg.norm(yz[inl] - c, axis=1) - r
+        # Every point's distance from the centre, once: row by row the inliers' are the same.
+        dist = _row_norms(yz - c)
+        rad = dist[inl]
+        res = rad - r
         centres[s], diam[s], rms[s] = c, 2 * r, float(np.sqrt(np.mean(res**2)))
         ang = np.arctan2(yz[inl, 1] - c[1], yz[inl, 0] - c[0])
-        rad = np.linalg.norm(yz[inl] - c, axis=1)
         sector = np.floor((ang + np.pi) / (2 * np.pi) * params.sectors).astype(int) % params.sectors
         cnt = np.bincount(sector, minlength=params.sectors)
         mean_r = np.bincount(sector, weights=rad, minlength=params.sectors) / np.maximum(cnt, 1)
@@ -239,7 +267,7 @@ def analyse_tube(
         if okd.sum() >= 3:
             oval[s] = float((d[okd].max() - d[okd].min()) / d[okd].mean())
         box = fit_rectangle(yz, params.side_inlier_m)
-        circle_residual = float(median(np.abs(np.linalg.norm(yz - c, axis=1) - r)))
+        circle_residual = float(median(np.abs(dist - r)))
         shapes[s] = section_of(circle_residual, box.median_residual_m)
         y_lo, y_hi, z_lo, z_hi = box.sides_m
         width[s], height[s] = y_hi - y_lo, z_hi - z_lo
