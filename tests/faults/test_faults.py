@@ -481,8 +481,11 @@ def test_a_comparison_past_its_time_budget_is_failed_and_the_next_one_runs(tmp_p
             TUBEWATCH_MAX_UPLOAD_BYTES=str(64 * 1024 * 1024),
         )
         admin, mover, operator = (stack.token(r) for r in ("admin", "mover", "operator"))
-        long_ref = cloud_bytes(tube_scan(seed=44, length_m=30.0))
-        long_cmp = cloud_bytes(tube_scan(seed=45, length_m=30.0, offset_m=(0.01, 0, 0)))
+        # A 120 m pair (4.3 M points a scan, 52 MB a file): `compare` alone takes about 10 s
+        # on a quiet two-core machine, 2.5 times the budget (a 30 m pair took 2.9 s once the
+        # pipeline got faster, and finished inside it).
+        long_ref = cloud_bytes(tube_scan(seed=44, length_m=120.0))
+        long_cmp = cloud_bytes(tube_scan(seed=45, length_m=120.0, offset_m=(0.01, 0, 0)))
         short_ref = cloud_bytes(tube_scan(seed=46, length_m=0.6))
         short_cmp = cloud_bytes(tube_scan(seed=47, length_m=0.6))
         worker = start_worker(stack)
