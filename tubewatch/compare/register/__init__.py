@@ -28,12 +28,12 @@ from tubewatch.compare.register.along_track import (
     AlongTrackParams,
     ReferenceFixtures,
     background_cells,
+    comparison_rows,
     comparison_structure,
     fit_shifts,
     on_background,
     reference_fixtures,
     shifts_of_structure,
-    structure_rows,
 )
 from tubewatch.compare.register.global_init import fpfh_ransac
 from tubewatch.compare.register.icp import apply_transform, residual_rms, robust_icp
@@ -374,7 +374,7 @@ class _AlongTrackContext:
     @cached_property
     def structure_rows(self) -> NDArray[np.float64]:
         """The comparison's points :func:`comparison_structure` samples, gathered once."""
-        return structure_rows(self.cmp, 2)
+        return comparison_rows(self.cmp)
 
     @cached_property
     def line_spacing_points(self) -> NDArray[np.float64]:

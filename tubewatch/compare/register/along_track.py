@@ -268,12 +268,22 @@ def _sample_index(n: int, n_max: int, seed: int) -> NDArray[np.int64] | None:
     return np.random.default_rng(seed).integers(0, n, n_max)
 
 
+_REFERENCE_SEED, _COMPARISON_SEED = 1, 2
+"""The seeds of the structure samples of the reference and of the comparison."""
+
+
 def structure_rows(points: NDArray[np.float64], seed: int) -> NDArray[np.float64]:
     """The rows (K, 3) of points (N, 3) that ``structure_points(points, ..., seed=seed)``
     samples (all of them up to ``_STRUCTURE_SAMPLE``), gathered in its order: what it finds
     among them is what it finds among points, with no pass over the whole scan (the sample
     is a quarter of a 6 M-point scan). Gather once, read at every step."""
     return _subsample(points, _STRUCTURE_SAMPLE, seed)
+
+
+def comparison_rows(cmp: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`structure_rows` of the comparison's points (N, 3), the rows
+    :func:`comparison_structure` samples: callers at several T gather them once."""
+    return structure_rows(cmp, _COMPARISON_SEED)
 
 
 def _subsample(points: NDArray[np.float64], n_max: int, seed: int) -> NDArray[np.float64]:
@@ -412,9 +422,9 @@ def reference_fixtures(
     s_r = reference_line_spacing_m
     # The background of a 1.5 M-point sample of the reference (a sample of that, in fact),
     # and the sample's structure off it: the rows gathered once for both.
-    rows = structure_rows(ref, 1)
+    rows = structure_rows(ref, _REFERENCE_SEED)
     background = background_cells(rows, params)
-    R = structure_points(rows, background, params, _STRUCTURE_SAMPLE, 1)
+    R = structure_points(rows, background, params, _STRUCTURE_SAMPLE, _REFERENCE_SEED)
     if len(R) < 12:
         empty = np.zeros(0, np.intp)
         return ReferenceFixtures(background, R, 0, R, np.zeros((0, 2), np.int64), empty, empty)
@@ -465,8 +475,10 @@ def comparison_structure(
 ) -> NDArray[np.float64]:
     """(K, 3) the comparison's dense structure off the reference's background, from a sample
     of ``apply_transform(T, cmp)`` (T None: cmp as it is), in the reference frame. The same of
-    ``structure_rows(cmp, 2)`` as of cmp (callers at several T gather those once)."""
-    return structure_points(cmp, fixtures.background, params, _STRUCTURE_SAMPLE, 2, T)
+    ``comparison_rows(cmp)`` as of cmp (callers at several T gather those once)."""
+    return structure_points(
+        cmp, fixtures.background, params, _STRUCTURE_SAMPLE, _COMPARISON_SEED, T
+    )
 
 
 def shifts_of_structure(
